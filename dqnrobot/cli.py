@@ -1,0 +1,178 @@
+"""The command line: parse, validate, call. No logic of its own lives here."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dqnrobot.errors import DqnRobotError
+
+app = typer.Typer(
+    help="Replicate Sasaki, Horiuchi & Kato (2017): DQN drives a robot around a figure-8 road.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+bench_app = typer.Typer(help="Benchmarks that print numbers.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+ResultsOpt = Annotated[Path, typer.Option("--results", help="Results directory.")]
+
+
+def _clean_errors(fn):
+    """Turn a DqnRobotError into one line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except DqnRobotError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted; run the same command again to resume", err=True)
+            raise typer.Exit(130) from None
+
+    return wrapper
+
+
+@app.command()
+@_clean_errors
+def run(
+    method: Annotated[str, typer.Argument(help="Method name under experiments/ or a TOML path.")],
+    seeds: Annotated[int, typer.Option(help="Train seeds 0..N-1.")] = 5,
+    seed: Annotated[
+        list[int] | None, typer.Option("--seed", help="Train only these seeds (repeatable).")
+    ] = None,
+    jobs: Annotated[
+        int | None, typer.Option(help="Runs at a time (default: as many as fit the cores).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Results directory.")] = Path("results"),
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a config key: KEY=VALUE.")
+    ] = None,
+    protocol: Annotated[
+        str | None, typer.Option(help="Protocol overlay, e.g. 'quick' (experiments/quick.toml).")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option(help="Train finished runs afresh (the old ones are moved aside).")
+    ] = False,
+    backend: Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")] = "process",
+    address: Annotated[
+        str | None, typer.Option(help="Ray cluster address (backend ray).")
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Train one method for several seeds; finished runs are skipped, unfinished ones resume."""
+    from dqnrobot.experiment.runner import run_method
+
+    if seeds < 1:
+        raise DqnRobotError(f"--seeds must be >= 1, got {seeds}")
+    if jobs is not None and jobs < 1:
+        raise DqnRobotError(f"--jobs must be >= 1, got {jobs}")
+    if backend not in ("process", "ray"):
+        raise DqnRobotError(f"--backend must be 'process' or 'ray', got {backend!r}")
+    seed_list = sorted(set(seed)) if seed else list(range(seeds))
+    if any(s < 0 for s in seed_list):
+        raise DqnRobotError("--seed must be >= 0")
+    run_method(
+        method,
+        seeds=seed_list,
+        jobs=jobs,
+        out=out,
+        overrides=list(set_ or []),
+        protocol=protocol,
+        force=force,
+        backend=backend,
+        address=address,
+        progress=progress,
+    )
+
+
+@app.command()
+@_clean_errors
+def evaluate(
+    method: Annotated[str, typer.Argument(help="Method whose trained seeds to evaluate.")],
+    track: Annotated[str, typer.Option(help="Course name or course file.")] = "concave",
+    results: ResultsOpt = Path("results"),
+) -> None:
+    """Experiment 2: every trained seed, greedily, from every test start of a course."""
+    from dqnrobot.experiment.evaluate import evaluate_method
+
+    path = evaluate_method(method, track=track, results=results)
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
+@_clean_errors
+def plot(results: ResultsOpt = Path("results")) -> None:
+    """Draw every figure the runs in RESULTS allow into RESULTS/figures/."""
+    from dqnrobot.analysis.figures import plot_all
+
+    for path in plot_all(results):
+        typer.echo(f"wrote {path}")
+
+
+@app.command()
+@_clean_errors
+def report(results: ResultsOpt = Path("results")) -> None:
+    """Write RESULTS/REPORT.md: each claim of the paper, its statistic and a computed verdict."""
+    from dqnrobot.analysis.report import write_report
+
+    typer.echo(f"wrote {write_report(results)}")
+
+
+@app.command()
+@_clean_errors
+def video(
+    method: Annotated[str, typer.Argument(help="Trained method.")],
+    seed: Annotated[int, typer.Option(help="Which seed's network.")] = 0,
+    track: Annotated[str, typer.Option(help="Course name or course file.")] = "figure8",
+    results: ResultsOpt = Path("results"),
+    out: Annotated[Path | None, typer.Option(help="Output MP4 path.")] = None,
+) -> None:
+    """An MP4 of one greedy episode: course, camera view and Q-values side by side."""
+    from dqnrobot.analysis.video import write_video
+
+    typer.echo(f"wrote {write_video(method, seed=seed, track=track, results=results, out=out)}")
+
+
+@app.command()
+@_clean_errors
+def world(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/world")) -> None:
+    """Pictures to check first: both courses with their start poses, and sample camera images."""
+    from dqnrobot.analysis.world_figures import write_world_figures
+
+    for path in write_world_figures(out):
+        typer.echo(f"wrote {path}")
+
+
+@bench_app.command("env")
+@_clean_errors
+def bench_env(
+    steps: Annotated[int, typer.Option(help="Environment steps to time.")] = 3000,
+) -> None:
+    """Environment steps per second (physics + sensors + camera) and renderer frames per second."""
+    from dqnrobot.bench.env import bench_env as _bench
+
+    _bench(steps=steps)
+
+
+@bench_app.command("train")
+@_clean_errors
+def bench_train(
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the numbers here.")] = None,
+    quick: Annotated[bool, typer.Option(help="Fewer repetitions (a smoke run).")] = False,
+) -> None:
+    """Update, act, env and end-to-end training speed, replay memory size and peak memory."""
+    from dqnrobot.bench.train import bench_train as _bench
+
+    _bench(json_path=json_path, quick=quick)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app(sys.argv[1:])

@@ -1,0 +1,248 @@
+"""Defaults + a method file (+ a protocol overlay + ``--set`` overrides) -> one validated, frozen config.
+
+Resolution order, later wins:
+  ``experiments/paper.toml`` <- the method's ``extends`` chain <- ``--protocol`` overlay <- ``--set KEY=VALUE``.
+Every key must exist in ``paper.toml``; an unknown key is an error that suggests the closest name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dqnrobot.errors import DqnRobotError
+
+#: Where method and protocol files live: ``./experiments`` when run from a checkout, else the
+#: ``experiments/`` folder next to the package (editable install).
+EXPERIMENTS_DIRS = (Path.cwd() / "experiments", Path(__file__).resolve().parents[1] / "experiments")
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every setting of one training run. Field docs give the paper's value; ``paper.toml`` holds it."""
+
+    track: str  #: training course name or path to a course file
+    camera: str  #: "body" (methods b–d) or "nobody" (method a)
+    train_max_steps: int  #: learning episodes without a collision end here (truncated)
+    warmup_steps: int  #: steps that only collect experience (paper: 10,000)
+    test_interval: int  #: learning steps between test runs (paper: 5,000)
+    num_tests: int  #: test runs in a whole run
+    test_max_steps: int  #: step cap of one test run
+    replay_capacity: int  #: transitions in the replay memory (paper: 100,000)
+    batch_size: int  #: minibatch size (paper: 32)
+    epsilon: float  #: epsilon of epsilon-greedy while learning (paper: 0.2)
+    target_update_interval: int  #: C, steps between target clones (paper: 5,000)
+    gamma: float  #: discount factor
+    learning_rate: float  #: RMSProp learning rate
+    rmsprop_alpha: float  #: RMSProp smoothing constant
+    rmsprop_eps: float  #: RMSProp epsilon
+    loss: str  #: "mse" or "huber"
+    double_dqn: bool  #: Double DQN targets (beyond the paper)
+    best_target_reuse: bool  #: reuse the best target network (§5.1)
+    reuse_threshold: float  #: reuse when a test reward < threshold x best (paper: 0.3)
+    profit_sharing: bool  #: Profit Sharing of the collision penalty (§5.2)
+    ps_k: int  #: K, transitions rewritten back (paper: 5)
+    ps_alpha: float  #: damping factor alpha (paper: 0.7)
+    ps_reward: float  #: the reward that triggers sharing (paper: the -20 collision penalty)
+    ps_until_test: int  #: switch Profit Sharing off after this test; 0 = never (method-f)
+    device: str  #: "cpu", "cuda" or "auto"
+    precision: str  #: "fp32" or "bf16"
+
+    @property
+    def total_steps(self) -> int:
+        """Learning steps of the whole run: the warm-up plus one test interval per test."""
+        return self.warmup_steps + self.num_tests * self.test_interval
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+FIELDS: dict[str, type] = {f.name: f.type for f in dataclasses.fields(Config)}
+_TYPES = {"str": str, "int": int, "float": float, "bool": bool}
+_CHOICES = {
+    "camera": ("body", "nobody"),
+    "loss": ("mse", "huber"),
+    "device": ("cpu", "cuda", "auto"),
+    "precision": ("fp32", "bf16"),
+}
+
+
+def experiments_dir() -> Path:
+    for d in EXPERIMENTS_DIRS:
+        if (d / "paper.toml").is_file():
+            return d
+    raise DqnRobotError("cannot find experiments/paper.toml (run from the project folder)")
+
+
+def known_methods() -> list[str]:
+    """Method names under ``experiments/`` (files with an ``extends`` key)."""
+    d = experiments_dir()
+    return sorted(p.stem for p in d.glob("*.toml") if "extends" in _read_toml(p))
+
+
+def known_protocols() -> list[str]:
+    d = experiments_dir()
+    return sorted(p.stem for p in d.glob("*.toml") if "extends" not in _read_toml(p))
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise DqnRobotError(f"malformed TOML in {path}: {e}") from None
+    except OSError as e:
+        raise DqnRobotError(f"cannot read {path}: {e.strerror}") from None
+
+
+def _resolve_file(name_or_path: str, kind: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.parent != Path("."):
+        if not p.is_file():
+            raise DqnRobotError(f"{kind} file not found: {p}")
+        return p
+    candidate = experiments_dir() / f"{name_or_path}.toml"
+    if candidate.is_file():
+        return candidate
+    known = known_methods() if kind == "method" else known_protocols()
+    raise DqnRobotError(f"unknown {kind} {name_or_path!r}; known: {', '.join(known)}")
+
+
+def _method_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[Path, dict[str, Any]]]:
+    """The method file and every file it extends, base first."""
+    if path.resolve() in seen:
+        raise DqnRobotError(f"'extends' loops back to {path}")
+    data = dict(_read_toml(path))
+    parent = data.pop("extends", None)
+    if parent is None:
+        return [(path, data)]
+    if not isinstance(parent, str):
+        raise DqnRobotError(f"{path}: 'extends' must be a method name, got {parent!r}")
+    base = experiments_dir() / f"{parent}.toml" if "/" not in parent else Path(parent)
+    if not base.is_file():
+        raise DqnRobotError(f"{path}: extends unknown method {parent!r}")
+    return [*_method_layers(base, (*seen, path.resolve())), (path, data)]
+
+
+def _unknown_key(key: str, where: str) -> DqnRobotError:
+    close = difflib.get_close_matches(key, FIELDS, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return DqnRobotError(f"unknown config key {key!r} in {where}{hint}")
+
+
+def _coerce(key: str, value: Any, where: str) -> Any:
+    want = _TYPES[FIELDS[key]] if isinstance(FIELDS[key], str) else FIELDS[key]
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if want is int and isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if not isinstance(value, want) or (want is int and isinstance(value, bool)):
+        raise DqnRobotError(
+            f"{key} must be {want.__name__}, got {value!r} ({type(value).__name__}) in {where}"
+        )
+    return value
+
+
+def parse_set(item: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` -> (key, value); the value is read as TOML (``1e-4``, ``true``, ``"body"``),
+    falling back to a bare string (``camera=nobody``)."""
+    if "=" not in item:
+        raise DqnRobotError(f"--set expects KEY=VALUE, got {item!r}")
+    key, raw = (s.strip() for s in item.split("=", 1))
+    if key not in FIELDS:
+        raise _unknown_key(key, "--set")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, _coerce(key, value, "--set")
+
+
+def validate(c: Config) -> Config:
+    """Range checks that no type can express. Raises DqnRobotError naming the key."""
+
+    def bad(key: str, rule: str) -> DqnRobotError:
+        return DqnRobotError(f"{key} = {getattr(c, key)!r} is out of range: {rule}")
+
+    for key in ("warmup_steps", "test_interval", "num_tests", "test_max_steps",
+                "replay_capacity", "batch_size", "target_update_interval", "train_max_steps"):
+        if getattr(c, key) < 1:
+            raise bad(key, "must be >= 1")
+    for key, choices in _CHOICES.items():
+        if getattr(c, key) not in choices:
+            raise DqnRobotError(f"{key} = {getattr(c, key)!r}; choose one of {', '.join(choices)}")
+    if not 0.0 <= c.epsilon <= 1.0:
+        raise bad("epsilon", "must be in [0, 1]")
+    if not 0.0 <= c.gamma < 1.0:
+        raise bad("gamma", "must be in [0, 1)")
+    if c.learning_rate <= 0:
+        raise bad("learning_rate", "must be > 0")
+    if not 0.0 < c.rmsprop_alpha < 1.0:
+        raise bad("rmsprop_alpha", "must be in (0, 1)")
+    if c.rmsprop_eps <= 0:
+        raise bad("rmsprop_eps", "must be > 0")
+    if not 0.0 <= c.reuse_threshold <= 1.0:
+        raise bad("reuse_threshold", "must be in [0, 1]")
+    if not 0.0 < c.ps_alpha < 1.0:
+        raise bad("ps_alpha", "must be in (0, 1)")
+    if c.ps_k < 1:
+        raise bad("ps_k", "must be >= 1")
+    if c.ps_until_test < 0:
+        raise bad("ps_until_test", "must be >= 0 (0 = never switch off)")
+    if c.batch_size > c.warmup_steps:
+        raise bad("batch_size", f"must not exceed warmup_steps ({c.warmup_steps})")
+    if c.batch_size > c.replay_capacity:
+        raise bad("batch_size", f"must not exceed replay_capacity ({c.replay_capacity})")
+    if c.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise DqnRobotError("device = 'cuda' but no CUDA GPU is available here")
+    return c
+
+
+def load_config(
+    method: str, protocol: str | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> Config:
+    """Resolve a method (name under ``experiments/`` or a path) into a validated Config.
+
+    Args:
+        method: a method name such as ``"method-d"`` or a path to a TOML file with ``extends``.
+        protocol: an overlay without ``extends`` (``"quick"`` or a path), applied after the method.
+        overrides: ``KEY=VALUE`` strings, applied last.
+    """
+    defaults_path = experiments_dir() / "paper.toml"
+    values = _read_toml(defaults_path)
+    for key in values:
+        if key not in FIELDS:
+            raise _unknown_key(key, str(defaults_path))
+    missing = set(FIELDS) - set(values)
+    if missing:
+        raise DqnRobotError(f"{defaults_path} lacks keys: {', '.join(sorted(missing))}")
+
+    layers = _method_layers(_resolve_file(method, "method"))
+    if protocol is not None:
+        ppath = _resolve_file(protocol, "protocol")
+        pdata = _read_toml(ppath)
+        if "extends" in pdata:
+            raise DqnRobotError(f"{ppath} is a method (it has 'extends'), not a protocol overlay")
+        layers.append((ppath, pdata))
+    for path, data in layers:
+        for key, value in data.items():
+            if key not in FIELDS:
+                raise _unknown_key(key, str(path))
+            values[key] = _coerce(key, value, str(path))
+    for item in overrides:
+        key, value = parse_set(item)
+        values[key] = value
+    values = {k: _coerce(k, v, "config") for k, v in values.items()}
+    return validate(Config(**values))
+
+
+def method_name(method: str) -> str:
+    """The results-folder name of a method argument: ``method-d`` or the stem of a path."""
+    return Path(method).stem
