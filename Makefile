@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH := torch==2.13.0
 
-.PHONY: install test lint format bench reproduce reproduce-quick clean
+.PHONY: install test lint format bench reproduce reproduce-quick
 
 install: $(STAMP)
 
@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev,ray]'
 	touch $(STAMP)
 
 test: install
@@ -28,3 +28,27 @@ lint: install
 format: install
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
+
+METHODS := method-a method-b method-c method-d
+RUN := $(BIN)/dqnrobot
+
+# The whole paper: 4 methods x 5 seeds at the paper's protocol, Experiment 2, figures, report.
+# Resumable: run it again after an interruption; finished runs are skipped.
+reproduce: install
+	for m in $(METHODS); do $(RUN) run $$m --seeds 5 --out results || exit 1; done
+	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results || exit 1; done
+	$(RUN) evaluate method-d --track concave --results results
+	$(RUN) plot --results results
+	$(RUN) report --results results
+
+# The same pipeline on experiments/quick.toml (fewer, shorter tests), into results/quick/.
+reproduce-quick: install
+	for m in $(METHODS); do $(RUN) run $$m --seeds 5 --protocol quick --out results/quick || exit 1; done
+	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results/quick || exit 1; done
+	$(RUN) evaluate method-d --track concave --results results/quick
+	$(RUN) plot --results results/quick
+	$(RUN) report --results results/quick
+
+bench: install
+	$(RUN) bench env
+	$(RUN) bench train

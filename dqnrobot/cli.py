@@ -62,9 +62,7 @@ def run(
         bool, typer.Option(help="Train finished runs afresh (the old ones are moved aside).")
     ] = False,
     backend: Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")] = "process",
-    address: Annotated[
-        str | None, typer.Option(help="Ray cluster address (backend ray).")
-    ] = None,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Train one method for several seeds; finished runs are skipped, unfinished ones resume."""
@@ -143,7 +141,9 @@ def video(
 
 @app.command()
 @_clean_errors
-def world(out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/world")) -> None:
+def world(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("results/world"),
+) -> None:
     """Pictures to check first: both courses with their start poses, and sample camera images."""
     from dqnrobot.analysis.world_figures import write_world_figures
 
@@ -165,7 +165,9 @@ def bench_env(
 @bench_app.command("train")
 @_clean_errors
 def bench_train(
-    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the numbers here.")] = None,
+    json_path: Annotated[
+        Path | None, typer.Option("--json", help="Also write the numbers here.")
+    ] = None,
     quick: Annotated[bool, typer.Option(help="Fewer repetitions (a smoke run).")] = False,
 ) -> None:
     """Update, act, env and end-to-end training speed, replay memory size and peak memory."""

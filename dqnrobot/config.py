@@ -1,7 +1,8 @@
-"""Defaults + a method file (+ a protocol overlay + ``--set`` overrides) -> one validated, frozen config.
+"""Defaults + a method file (+ protocol overlay + ``--set``) -> one validated, frozen config.
 
 Resolution order, later wins:
-  ``experiments/paper.toml`` <- the method's ``extends`` chain <- ``--protocol`` overlay <- ``--set KEY=VALUE``.
+  ``experiments/paper.toml`` <- the method's ``extends`` chain <- ``--protocol`` overlay
+  <- ``--set KEY=VALUE``.
 Every key must exist in ``paper.toml``; an unknown key is an error that suggests the closest name.
 """
 
@@ -23,7 +24,7 @@ EXPERIMENTS_DIRS = (Path.cwd() / "experiments", Path(__file__).resolve().parents
 
 @dataclass(frozen=True)
 class Config:
-    """Every setting of one training run. Field docs give the paper's value; ``paper.toml`` holds it."""
+    """Every setting of one training run; ``experiments/paper.toml`` holds the paper's values."""
 
     track: str  #: training course name or path to a course file
     camera: str  #: "body" (methods b–d) or "nobody" (method a)
@@ -168,8 +169,16 @@ def validate(c: Config) -> Config:
     def bad(key: str, rule: str) -> DqnRobotError:
         return DqnRobotError(f"{key} = {getattr(c, key)!r} is out of range: {rule}")
 
-    for key in ("warmup_steps", "test_interval", "num_tests", "test_max_steps",
-                "replay_capacity", "batch_size", "target_update_interval", "train_max_steps"):
+    for key in (
+        "warmup_steps",
+        "test_interval",
+        "num_tests",
+        "test_max_steps",
+        "replay_capacity",
+        "batch_size",
+        "target_update_interval",
+        "train_max_steps",
+    ):
         if getattr(c, key) < 1:
             raise bad(key, "must be >= 1")
     for key, choices in _CHOICES.items():

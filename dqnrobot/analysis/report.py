@@ -1,0 +1,611 @@
+"""results/REPORT.md: each claim C1–C7 of SPEC §3, the statistic that tests it, and a verdict.
+
+Every number in the report is computed here from the results files; the verdict rules live in
+:mod:`dqnrobot.analysis.stats` and the windows and margins below, and the report prints them.
+The unit of replication is the seed: a statistic is first reduced to one value per run, then
+compared across seeds (bootstrap CI of the difference of means, P(X > Y) over seed pairs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from dqnrobot.analysis import stats
+from dqnrobot.analysis.figures import ANALYSED_METHOD, FIGURE_NAMES, TEST_COURSE
+from dqnrobot.analysis.results import (
+    Q_COLUMNS,
+    Run,
+    atomic_write_text,
+    load_eval,
+    load_eval_trajectories,
+    load_evals,
+    load_trajectories,
+    method_label,
+    methods_of,
+    require_runs,
+)
+from dqnrobot.env import REWARD_FAR
+
+#: The reward of one step far from the wall (§4.3, from the env so there is one source);
+#: ``FAR_REWARD * test_max_steps`` is the best accumulated reward a test run can reach, the scale
+#: of the reward margins below.
+FAR_REWARD = REWARD_FAR
+#: Smallest difference in mean test reward worth a claim, and the equivalence margin of C4, as a
+#: share of the best possible test reward.
+REWARD_MARGIN_SHARE = 0.10
+#: Smallest difference worth a claim in a share (of test runs ending in a collision), C5.
+SHARE_MARGIN = 0.10
+#: C3's early window: the paper's "before 20 tests" out of about 50, i.e. the first 40 %.
+EARLY_TESTS = 20
+EARLY_SHARE = 0.4
+#: C5's "after learning": the last fifth of the tests.
+FINAL_SHARE = 0.2
+#: C6: the (d) network "avoids walls" on the unseen course when more than this share of its
+#: episodes (one per start pose) end without a collision, and "turns both ways" when more than
+#: this share of episodes use both turn actions.
+C6_THRESHOLD = 0.5
+
+A, B, C, D = "method-a", "method-b", "method-c", "method-d"
+
+
+@dataclass
+class Claim:
+    """One row of the summary: what was tested and how it came out."""
+
+    key: str
+    text: str
+    statistic: str
+    estimate: float = float("nan")
+    ci: tuple[float, float] = (float("nan"), float("nan"))
+    p_improvement: float = float("nan")
+    seeds: str = "0"
+    verdict: str = stats.INCONCLUSIVE
+    rule: str = ""
+    details: list[str] = field(default_factory=list)
+
+
+def _fmt(v: float, digits: int = 1) -> str:
+    if v is None or not np.isfinite(v):
+        return "n/a"
+    return f"{v:,.{digits}f}"
+
+
+def _ci(ci: tuple[float, float], digits: int = 1) -> str:
+    lo, hi = ci
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return "n/a"
+    return f"[{_fmt(lo, digits)}, {_fmt(hi, digits)}]"
+
+
+# --- windows over tests ------------------------------------------------------------------------
+
+
+def _num_tests(runs: list[Run], methods: tuple[str, ...]) -> int:
+    """The planned number of tests of the compared runs (the smallest, if they differ)."""
+    ns = [int(r.config.get("num_tests", 0)) for r in runs if r.method in methods]
+    return min(n for n in ns if n > 0) if any(n > 0 for n in ns) else 0
+
+
+def _test_max_steps(runs: list[Run], methods: tuple[str, ...]) -> int:
+    ns = [int(r.config.get("test_max_steps", 0)) for r in runs if r.method in methods]
+    return min(n for n in ns if n > 0) if any(n > 0 for n in ns) else 0
+
+
+def early_window(num_tests: int) -> tuple[int, int]:
+    """Test numbers (first, last) of C3's early stage: the first min(20, 40 %) tests."""
+    return 1, max(1, min(EARLY_TESTS, round(EARLY_SHARE * num_tests)))
+
+
+def late_window(num_tests: int) -> tuple[int, int]:
+    """Test numbers of C4's "after the middle stage": those after num_tests / 2."""
+    return num_tests // 2 + 1, num_tests
+
+
+def final_window(num_tests: int) -> tuple[int, int]:
+    """Test numbers of C5's "after learning": the last fifth (at least one test)."""
+    return max(1, num_tests - max(1, round(FINAL_SHARE * num_tests)) + 1), num_tests
+
+
+def per_seed(
+    evals: pd.DataFrame,
+    method: str,
+    column: str = "reward",
+    window: tuple[int, int] | None = None,
+    how: str = "mean",
+) -> np.ndarray:
+    """One value per seed of ``method``: ``how`` of ``column`` over the tests in ``window``.
+
+    A run that has no test inside the window (unfinished) gives no value.
+    """
+    d = evals[evals["method"] == method]
+    if window is not None:
+        d = d[(d["test_number"] >= window[0]) & (d["test_number"] <= window[1])]
+    if d.empty:
+        return np.array([])
+    return d.groupby("seed")[column].agg(how).astype(float).to_numpy()
+
+
+# --- the claims --------------------------------------------------------------------------------
+
+
+def _superiority(
+    claim: Claim, x: np.ndarray, y: np.ndarray, margin: float, unit: str = ""
+) -> Claim:
+    c = stats.compare(x, y)
+    claim.estimate, claim.ci, claim.p_improvement = c.estimate, c.ci, c.p_improvement
+    claim.seeds = f"{c.n_x} vs {c.n_y}"
+    claim.verdict = stats.superiority_verdict(c, margin)
+    claim.rule = (
+        f"supported if the 95 % CI of the difference lies above 0 and P(X > Y) >= "
+        f"{stats.MIN_PROB_IMPROVEMENT}; not supported if the CI lies below the smallest "
+        f"difference worth a claim ({_fmt(margin, 2)}{unit}); otherwise inconclusive"
+    )
+    claim.details.append(f"means: X = {_fmt(c.mean_x, 2)}, Y = {_fmt(c.mean_y, 2)}{unit}")
+    return claim
+
+
+def claim_c1(evals: pd.DataFrame, runs: list[Run]) -> Claim:
+    """C1: (b) learns better than (a): mean test reward over the whole run, (b) − (a)."""
+    claim = Claim(
+        "C1",
+        "(b) learns better than (a): seeing its own body helps",
+        "mean test reward over the whole run, (b) − (a)",
+    )
+    margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (A, B))
+    return _superiority(claim, per_seed(evals, B), per_seed(evals, A), margin)
+
+
+def claim_c2(evals: pd.DataFrame, runs: list[Run]) -> Claim:
+    """C2: (c) learns much better than (b): mean test reward over the whole run, (c) − (b)."""
+    claim = Claim(
+        "C2",
+        "original DQN is unstable; (c) learns much better than (b)",
+        "mean test reward over the whole run, (c) − (b)",
+    )
+    margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (B, C))
+    out = _superiority(claim, per_seed(evals, C), per_seed(evals, B), margin)
+    # "Unstable": how much a run's reward swings from test to test, reported beside the verdict.
+    sd_b, sd_c = per_seed(evals, B, how="std"), per_seed(evals, C, how="std")
+    mean_sd_b = np.mean(sd_b) if len(sd_b) else np.nan
+    mean_sd_c = np.mean(sd_c) if len(sd_c) else np.nan
+    out.details.append(
+        "instability (SD of a run's test rewards, mean over seeds): "
+        f"(b) {_fmt(mean_sd_b)}, (c) {_fmt(mean_sd_c)}"
+    )
+    return out
+
+
+def claim_c3(evals: pd.DataFrame, runs: list[Run]) -> Claim:
+    """C3: (d) rises faster than (c) early: mean test reward over the early tests, (d) − (c)."""
+    w = early_window(_num_tests(runs, (C, D)))
+    claim = Claim(
+        "C3",
+        "(d) rises faster and higher than (c) before ~20 test runs",
+        f"mean test reward over tests {w[0]}–{w[1]}, (d) − (c)",
+    )
+    margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (C, D))
+    return _superiority(claim, per_seed(evals, D, window=w), per_seed(evals, C, window=w), margin)
+
+
+def claim_c4(evals: pd.DataFrame, runs: list[Run]) -> Claim:
+    """C4: (d) ≈ (c) after the middle: equivalence test on the late mean test reward."""
+    n = _num_tests(runs, (C, D))
+    w = late_window(n)
+    claim = Claim(
+        "C4",
+        "after the middle stage (d) performs about like (c)",
+        f"mean test reward over tests {w[0]}–{w[1]}, (d) − (c), equivalence",
+    )
+    margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (C, D))
+    c = stats.compare(per_seed(evals, D, window=w), per_seed(evals, C, window=w))
+    claim.estimate, claim.ci, claim.p_improvement = c.estimate, c.ci, c.p_improvement
+    claim.seeds = f"{c.n_x} vs {c.n_y}"
+    claim.verdict = stats.equivalence_verdict(c, margin)
+    claim.rule = (
+        f"supported if the whole 95 % CI of the difference lies within ±{_fmt(margin, 0)} "
+        f"({REWARD_MARGIN_SHARE:.0%} of the best possible test reward); not supported if it lies "
+        "wholly outside; otherwise inconclusive"
+    )
+    claim.details.append(f"means: (d) = {_fmt(c.mean_x, 2)}, (c) = {_fmt(c.mean_y, 2)}")
+    return claim
+
+
+def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame) -> Claim:
+    """C5: after learning (a)/(b) collide soon, (c)/(d) keep away from the walls."""
+    n = _num_tests(runs, (A, B, C, D))
+    w = final_window(n)
+    steps_cap = _test_max_steps(runs, (A, B, C, D))
+    claim = Claim(
+        "C5",
+        "after learning (a)/(b) hit the wall soon; (c)/(d) keep away from the walls",
+        f"share of the final tests ({w[0]}–{w[1]}) ending in a collision, (a)+(b) − (c)+(d)",
+    )
+
+    def pooled(methods: tuple[str, ...], column: str) -> np.ndarray:
+        return np.concatenate([per_seed(evals, m, column, window=w) for m in methods])
+
+    share = _superiority(
+        claim, pooled((A, B), "collided"), pooled((C, D), "collided"), SHARE_MARGIN
+    )
+    steps_c = stats.compare(pooled((C, D), "steps"), pooled((A, B), "steps"))
+    steps_v = stats.superiority_verdict(steps_c, SHARE_MARGIN * steps_cap)
+    share.details.append(
+        f"steps survived in the final tests, (c)+(d) − (a)+(b): {_fmt(steps_c.estimate)} "
+        f"(95 % CI {_ci(steps_c.ci)}, P = {_fmt(steps_c.p_improvement, 2)}, margin "
+        f"{_fmt(SHARE_MARGIN * steps_cap, 0)} steps) -> {steps_v}"
+    )
+    if not traj.empty:
+        # Keeping away from the walls, seen by the sensors: the mean minimum reading per run.
+        tt = traj.merge(
+            evals[["method", "seed", "test", "test_number"]], on=["method", "seed", "test"]
+        )
+        tt = tt[(tt["test_number"] >= w[0]) & (tt["test_number"] <= w[1])]
+        for group in ((A, B), (C, D)):
+            g = tt[tt["method"].isin(group)]
+            share.details.append(
+                f"mean minimum sensor reading in the final tests, {' + '.join(group)}: "
+                f"{_fmt(g['min_sensor'].mean() if len(g) else np.nan, 3)} m"
+            )
+    share.verdict = stats.combine([share.verdict, steps_v])
+    share.rule += (
+        "; and the same rule for steps survived ((c)+(d) − (a)+(b)); both must hold; "
+        f"inconclusive if any of the four methods has fewer than {stats.MIN_SEEDS} seeds"
+    )
+    few = [m for m in (A, B, C, D) if len(per_seed(evals, m, window=w)) < stats.MIN_SEEDS]
+    if few:
+        # Pooling (a)+(b) must not hide that one of them was run with a single seed.
+        share.verdict = stats.INCONCLUSIVE
+        share.details.append(f"fewer than {stats.MIN_SEEDS} seeds in: {', '.join(few)}")
+    return share
+
+
+def claim_c6(results: Path, runs: list[Run]) -> Claim:
+    """C6: the (d) net avoids walls and turns both ways on the unseen concave course."""
+    claim = Claim(
+        "C6",
+        f"the (d) net avoids walls and turns left and right on the unseen {TEST_COURSE} course",
+        f"share of episodes on {TEST_COURSE} without a collision (one per start pose), "
+        "mean over seeds",
+    )
+    ev = load_eval(results, ANALYSED_METHOD, TEST_COURSE)
+    claim.rule = (
+        f"supported if the 95 % CI of the mean collision-free share lies above {C6_THRESHOLD} and "
+        f"that of the share of episodes using both turn actions too; not supported if either lies "
+        "below; otherwise inconclusive"
+    )
+    if ev is None or ev.empty:
+        claim.details.append(
+            f"no {ANALYSED_METHOD}/eval-{TEST_COURSE}.csv: run "
+            f"`dqnrobot evaluate {ANALYSED_METHOD} --track {TEST_COURSE}`"
+        )
+        return claim
+    ev = ev.assign(free=~ev["collided"], both=(ev["left_turns"] > 0) & (ev["right_turns"] > 0))
+    free = ev.groupby("seed")["free"].mean().to_numpy(dtype=float)
+    both = ev.groupby("seed")["both"].mean().to_numpy(dtype=float)
+    claim.estimate = float(free.mean())
+    claim.ci = stats.bootstrap_mean_ci(free)
+    claim.p_improvement = float(np.mean(free > C6_THRESHOLD))
+    claim.seeds = str(len(free))
+    v_free = stats.threshold_verdict(free, C6_THRESHOLD)
+    v_both = stats.threshold_verdict(both, C6_THRESHOLD)
+    claim.verdict = stats.combine([v_free, v_both])
+    claim.details += [
+        f"collision-free share per seed: {', '.join(_fmt(v, 2) for v in free)} -> {v_free}",
+        f"share of episodes using both turn actions: mean {_fmt(both.mean(), 2)} (95 % CI "
+        f"{_ci(stats.bootstrap_mean_ci(both), 2)}) -> {v_both}",
+        f"left turns per episode {_fmt(ev['left_turns'].mean())}, right turns "
+        f"{_fmt(ev['right_turns'].mean())}; share of steps far from the wall "
+        f"{_fmt(ev['far_share'].mean(), 2)}; {len(ev)} episodes",
+        "the P column holds the share of seeds above the threshold",
+    ]
+    return claim
+
+
+def _c7_rows(results: Path, runs: list[Run], evals: pd.DataFrame) -> pd.DataFrame:
+    """The analysed method's trained-network steps: final-window test runs + Experiment 2."""
+    d_runs = [r for r in runs if r.method == ANALYSED_METHOD]
+    parts = []
+    traj = load_trajectories(d_runs)
+    if not traj.empty:
+        w = final_window(_num_tests(runs, (ANALYSED_METHOD,)))
+        tt = traj.merge(
+            evals[["method", "seed", "test", "test_number"]], on=["method", "seed", "test"]
+        )
+        parts.append(tt[(tt["test_number"] >= w[0]) & (tt["test_number"] <= w[1])])
+    tracks = {r.config.get("track", "figure8") for r in d_runs} | {TEST_COURSE}
+    for track in sorted(tracks):
+        df = load_eval_trajectories(results, ANALYSED_METHOD, track)
+        if df is not None:
+            parts.append(df)
+    cols = ["seed", "collided", "min_sensor", "action", *Q_COLUMNS]
+    parts = [p[cols] for p in parts if not p.empty]
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=cols)
+
+
+def claim_c7(results: Path, runs: list[Run], evals: pd.DataFrame) -> Claim:
+    """C7: Q is low near/facing a wall and high far from it; the action into the wall is low."""
+    claim = Claim(
+        "C7",
+        "Q(s, a) is low near a wall and high far from it; the action into the wall is very low",
+        "Spearman correlation of V(s) = max_a Q(s, a) with the minimum sensor reading, per seed",
+    )
+    claim.rule = (
+        "supported if the 95 % CI of the mean per-seed correlation lies above 0 and that of "
+        "Q(taken action just before a collision) − Q(taken action elsewhere) lies below 0; not "
+        "supported if either lies on the wrong side of 0; the second part is left out when fewer "
+        f"than {stats.MIN_SEEDS} seeds collide at all"
+    )
+    rows = _c7_rows(results, runs, evals)
+    if rows.empty:
+        claim.details.append(f"no trajectories of {ANALYSED_METHOD}")
+        return claim
+    q = rows[list(Q_COLUMNS)].to_numpy(dtype=float)
+    rows = rows.assign(v=q.max(axis=1), q_taken=q[np.arange(len(q)), rows["action"].astype(int)])
+    rho = np.array([stats.spearman(g["v"], g["min_sensor"]) for _, g in rows.groupby("seed")])
+    rho = rho[np.isfinite(rho)]
+    claim.estimate = float(rho.mean()) if len(rho) else float("nan")
+    claim.ci = stats.bootstrap_mean_ci(rho)
+    claim.p_improvement = float(np.mean(rho > 0)) if len(rho) else float("nan")
+    claim.seeds = str(len(rho))
+    verdicts = [stats.threshold_verdict(rho, 0.0)]
+    claim.details.append(
+        f"Spearman rho per seed: {', '.join(_fmt(r, 2) for r in rho)} -> {verdicts[0]} "
+        "(the P column holds the share of seeds with rho > 0)"
+    )
+    gaps = []
+    for _, g in rows.groupby("seed"):
+        hit = g["collided"].to_numpy(dtype=bool)
+        if hit.any() and (~hit).any():
+            gaps.append(g["q_taken"][hit].mean() - g["q_taken"][~hit].mean())
+    gaps_a = np.asarray(gaps, dtype=float)
+    if len(gaps_a) >= stats.MIN_SEEDS:
+        # Below 0 is the claim: flip the sign so that threshold_verdict's "above" reads "lower".
+        v_gap = stats.threshold_verdict(-gaps_a, 0.0)
+        verdicts.append(v_gap)
+        claim.details.append(
+            f"Q of the action taken just before a collision minus Q of the actions taken "
+            f"elsewhere: mean {_fmt(gaps_a.mean(), 2)} (95 % CI "
+            f"{_ci(stats.bootstrap_mean_ci(gaps_a), 2)}, {len(gaps_a)} seeds) -> {v_gap}"
+        )
+    else:
+        claim.details.append(
+            f"only {len(gaps_a)} seed(s) collide in these steps: the Q-before-collision part is "
+            "left out"
+        )
+    claim.verdict = stats.combine(verdicts)
+    claim.details.append(f"{len(rows)} steps of the trained {ANALYSED_METHOD} network")
+    return claim
+
+
+def evaluate_claims(results: Path) -> list[Claim]:
+    """Every claim of SPEC §3 tested on the runs under ``results``."""
+    results = Path(results)
+    runs = require_runs(results)
+    evals = load_evals(runs)
+    traj = load_trajectories(runs)
+    makers: list[Callable[[], Claim]] = [
+        lambda: claim_c1(evals, runs),
+        lambda: claim_c2(evals, runs),
+        lambda: claim_c3(evals, runs),
+        lambda: claim_c4(evals, runs),
+        lambda: claim_c5(evals, runs, traj),
+        lambda: claim_c6(results, runs),
+        lambda: claim_c7(results, runs, evals),
+    ]
+    present = set(methods_of(runs))
+    claims = [make() for make in makers]
+    for claim in claims[2:5]:
+        if claim.seeds.startswith("0 ") or claim.seeds.endswith(" 0"):
+            # A window of planned test numbers that some method's runs have not reached yet.
+            claim.details.insert(
+                0,
+                "a compared method has no run with tests in this window "
+                "(unfinished runs, or fewer tests than planned)",
+            )
+    for claim in claims:
+        needed = [m for m in (A, B, C, D) if m in _needs(claim.key) and m not in present]
+        if needed:
+            claim.details.insert(0, f"no runs of {', '.join(needed)}")
+    return claims
+
+
+def _needs(key: str) -> tuple[str, ...]:
+    return {
+        "C1": (A, B),
+        "C2": (B, C),
+        "C3": (C, D),
+        "C4": (C, D),
+        "C5": (A, B, C, D),
+        "C6": (D,),
+        "C7": (D,),
+    }[key]
+
+
+# --- the markdown ------------------------------------------------------------------------------
+
+
+def _hms(seconds: float) -> str:
+    if not np.isfinite(seconds):
+        return "n/a"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _protocol_section(runs: list[Run], evals: pd.DataFrame) -> list[str]:
+    lines = [
+        "## Protocol actually run",
+        "",
+        "| method | seeds | finished | protocol | warm-up steps | steps between tests | tests "
+        "planned | tests run (min–max) | test step cap | total steps | version |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in methods_of(runs):
+        rs = [r for r in runs if r.method == m]
+
+        def vals(key: str, rs: list[Run] = rs) -> str:
+            return ", ".join(sorted({str(r.config.get(key, "?")) for r in rs}))
+
+        counts = evals[evals["method"] == m].groupby("seed")["test"].count()
+        run_lo = int(counts.min()) if len(counts) else 0
+        run_hi = int(counts.max()) if len(counts) else 0
+        total = {
+            int(r.config.get("warmup_steps", 0))
+            + int(r.config.get("num_tests", 0)) * int(r.config.get("test_interval", 0))
+            for r in rs
+        }
+        lines.append(
+            f"| {method_label(m)} | {', '.join(str(r.seed) for r in rs)} | "
+            f"{sum(r.done for r in rs)}/{len(rs)} | "
+            f"{', '.join(sorted({str(r.meta.get('protocol') or 'paper') for r in rs}))} | "
+            f"{vals('warmup_steps')} | {vals('test_interval')} | {vals('num_tests')} | "
+            f"{run_lo}–{run_hi} | {vals('test_max_steps')} | "
+            f"{', '.join(f'{t:,}' for t in sorted(total))} | "
+            f"{', '.join(sorted({str(r.meta.get('version', '?')) for r in rs}))} |"
+        )
+    lines += [
+        "",
+        "## Wall time",
+        "",
+        "From the last `wall_time` of each run's evals.csv (seconds since the run started, "
+        "resumes included).",
+        "",
+        "| method | runs | mean per run | shortest | longest | all runs |",
+        "|---|---|---|---|---|---|",
+    ]
+    total_all = 0.0
+    for m in methods_of(runs):
+        wt = evals[evals["method"] == m].groupby("seed")["wall_time"].max().astype(float)
+        if wt.empty:
+            lines.append(f"| {method_label(m)} | 0 | n/a | n/a | n/a | n/a |")
+            continue
+        total_all += float(wt.sum())
+        lines.append(
+            f"| {method_label(m)} | {len(wt)} | {_hms(wt.mean())} | {_hms(wt.min())} | "
+            f"{_hms(wt.max())} | {_hms(wt.sum())} |"
+        )
+    lines += ["", f"All runs together: {_hms(total_all)} (h:mm:ss).", ""]
+    return lines
+
+
+def _config_section(runs: list[Run]) -> list[str]:
+    methods = methods_of(runs)
+    first: dict[str, dict[str, Any]] = {}
+    for m in methods:
+        first[m] = next(r for r in runs if r.method == m).config
+    keys = sorted({k for c in first.values() for k in c})
+    lines = [
+        "## Config of every method",
+        "",
+        "Keys whose value differs between methods are in bold.",
+        "",
+        "| key | " + " | ".join(method_label(m) for m in methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for k in keys:
+        values = [first[m].get(k, "") for m in methods]
+        differs = len({repr(v) for v in values}) > 1
+        name = f"**{k}**" if differs else k
+        lines.append(f"| {name} | " + " | ".join(str(v) for v in values) + " |")
+    lines.append("")
+    return lines
+
+
+def _figures_section(results: Path) -> list[str]:
+    captions = {
+        "fig6_camera": "Fig. 6: camera images of both mounts",
+        "fig8_rewards": "Fig. 8: accumulated reward in each test run (mean, 95 % CI, seeds)",
+        "fig9_trajectories": "Fig. 9: trajectories after learning",
+        "fig11_generalisation": (
+            f"Fig. 11: {method_label(ANALYSED_METHOD)} on the {TEST_COURSE} course"
+        ),
+        "fig12_state_value": "Fig. 12: state value along a trajectory",
+        "fig13_q_values": "Fig. 13: action values in several situations",
+    }
+    lines = ["## Figures", ""]
+    for name in FIGURE_NAMES:
+        png = results / "figures" / f"{name}.png"
+        if png.is_file():
+            lines += [f"![{captions[name]}](figures/{name}.png)", "", f"*{captions[name]}*", ""]
+        else:
+            lines += [
+                f"- {captions[name]}: not drawn (run `dqnrobot plot`; it names the runs it needs)",
+                "",
+            ]
+    return lines
+
+
+def render_report(results: Path) -> str:
+    """The report's markdown text (see :func:`write_report`)."""
+    results = Path(results)
+    runs = require_runs(results)
+    evals = load_evals(runs)
+    claims = evaluate_claims(results)
+    versions = sorted({str(r.meta.get("version", "?")) for r in runs})
+    lines = [
+        "# Replication report: Sasaki, Horiuchi & Kato (2017)",
+        "",
+        f"Written by `dqnrobot report` (dqnrobot {', '.join(versions)}) from {len(runs)} runs "
+        f"under `{results}`. Every number below is computed from the results files.",
+        "",
+        "## Summary",
+        "",
+        "| claim | statistic | estimate | 95 % CI | P(X > Y)* | seeds | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in claims:
+        digits = 2 if c.key in ("C5", "C6", "C7") else 1
+        lines.append(
+            f"| {c.key} | {c.statistic} | {_fmt(c.estimate, digits)} | {_ci(c.ci, digits)} | "
+            f"{_fmt(c.p_improvement, 2)} | {c.seeds} | **{c.verdict}** |"
+        )
+    lines += [
+        "",
+        "Seeds are the unit: each statistic is one number per run, CIs are percentile-bootstrap "
+        f"intervals ({stats.N_RESAMPLES:,} resamples) of the difference of means over seeds, "
+        "P(X > Y) is the share of seed pairs in which the first method wins (ties count one "
+        f"half). With fewer than {stats.MIN_SEEDS} seeds on a side a claim is inconclusive. "
+        "\\* For C6 and C7, which test one method against a threshold, the column holds the "
+        "share of seeds beyond the threshold instead. For C5 the seeds are runs of two methods "
+        "pooled.",
+        "",
+        "## Claims in detail",
+        "",
+    ]
+    for c in claims:
+        lines += [
+            f"### {c.key}: {c.text}",
+            "",
+            f"- statistic: {c.statistic}",
+            f"- estimate {_fmt(c.estimate, 3)}, 95 % CI {_ci(c.ci, 3)}, "
+            f"P = {_fmt(c.p_improvement, 2)}, seeds {c.seeds}",
+            f"- rule: {c.rule}",
+        ]
+        lines += [f"- {d}" for d in c.details]
+        lines += [f"- **verdict: {c.verdict}**", ""]
+    lines += _figures_section(results)
+    lines += _protocol_section(runs, evals)
+    lines += _config_section(runs)
+    return "\n".join(lines) + "\n"
+
+
+def write_report(results: Path) -> Path:
+    """Write ``results/REPORT.md``: claims C1–C7 with statistics, CIs, verdicts, figures, protocol.
+
+    Args:
+        results: the results directory.
+
+    Returns:
+        The path of the report.
+
+    Raises:
+        DqnRobotError: when ``results`` holds no runs, or a results file is malformed.
+    """
+    results = Path(results)
+    text = render_report(results)
+    return atomic_write_text(text, results / "REPORT.md")

@@ -1,0 +1,303 @@
+"""Reading the results tree (docs/ARCHITECTURE.md, "Results layout") into pandas tables.
+
+Everything the figures and the report show is read through this module, so a malformed or
+missing file fails here with one clear :class:`DqnRobotError` line instead of a pandas traceback.
+
+    results/<method>/seed-<k>/{config.json, evals.csv, train.csv, trajectories.csv, model.pt, DONE}
+    results/<method>/eval-<track>.csv  (+ eval-<track>-trajectories.csv, written by evaluate.py)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from dqnrobot.errors import DqnRobotError
+
+EVALS_COLUMNS = (
+    "test",
+    "step",
+    "reward",
+    "steps",
+    "collided",
+    "reuse_fired",
+    "start_index",
+    "wall_time",
+)
+TRAIN_COLUMNS = (
+    "episode",
+    "step",
+    "steps",
+    "return",
+    "collisions",
+    "mean_loss",
+    "mean_max_q",
+    "wall_time",
+)
+TRAJECTORY_COLUMNS = (
+    "test",
+    "start_index",
+    "t",
+    "x",
+    "y",
+    "heading",
+    "action",
+    "reward",
+    "collided",
+    "min_sensor",
+    "q0",
+    "q1",
+    "q2",
+    "q3",
+)
+EVAL_COLUMNS = (
+    "seed",
+    "start_index",
+    "reward",
+    "steps",
+    "collided",
+    "far_share",
+    "left_turns",
+    "right_turns",
+)
+#: Per-step rows of an Experiment-2 rollout: the trajectories.csv columns, with ``seed`` first
+#: (the ``test`` column holds -1: these steps belong to no test run of the training).
+EVAL_TRAJECTORY_COLUMNS = ("seed", *TRAJECTORY_COLUMNS)
+Q_COLUMNS = ("q0", "q1", "q2", "q3")
+#: Action names in the order of the Q outputs (ARCHITECTURE.md, Discrete(4)).
+ACTION_NAMES = ("forward", "turn right", "turn left", "backward")
+
+#: How the paper names the methods (§6.1.1); e and f are this project's additions.
+METHOD_LABELS = {
+    "method-a": "(a) DQN, body not visible",
+    "method-b": "(b) DQN, body visible",
+    "method-c": "(c) best-target reuse",
+    "method-d": "(d) best-target reuse + Profit Sharing",
+    "method-e": "(e) (d) + Double DQN",
+    "method-f": "(f) (d), Profit Sharing only early",
+}
+
+_SEED_DIR = re.compile(r"^seed-(\d+)$")
+
+
+def method_label(method: str) -> str:
+    """The display name of a method folder: the paper's wording for a–f, else the folder name."""
+    return METHOD_LABELS.get(method, method)
+
+
+def track_stem(track: str) -> str:
+    """The name a course takes in file names: ``concave`` or the stem of a course file path."""
+    return Path(track).stem
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run found on disk.
+
+    Attributes:
+        method: the method folder name (``method-d``).
+        seed: the seed number ``k`` of ``seed-<k>``.
+        path: the run folder.
+        meta: the parsed ``config.json`` (``method``, ``seed``, ``version``, ``protocol``,
+            ``config``).
+    """
+
+    method: str
+    seed: int
+    path: Path
+    meta: dict[str, Any] = field(repr=False)
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """Every Config key of the run (the ``config`` object of config.json)."""
+        return self.meta.get("config", {})
+
+    @property
+    def done(self) -> bool:
+        """True when the run finished (its DONE marker exists)."""
+        return (self.path / "DONE").is_file()
+
+    def file(self, name: str) -> Path:
+        """Path of one of the run's files, e.g. ``run.file("evals.csv")``."""
+        return self.path / name
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DqnRobotError(f"malformed JSON in {path}: {e.msg} (line {e.lineno})") from None
+    except OSError as e:
+        raise DqnRobotError(f"cannot read {path}: {e.strerror}") from None
+    if not isinstance(data, dict):
+        raise DqnRobotError(f"{path} must hold a JSON object")
+    return data
+
+
+def find_runs(results: Path) -> list[Run]:
+    """Every ``<method>/seed-<k>/`` folder under ``results`` that has a config.json, sorted.
+
+    Args:
+        results: the results directory.
+
+    Raises:
+        DqnRobotError: when ``results`` is not a directory.
+    """
+    results = Path(results)
+    if not results.is_dir():
+        raise DqnRobotError(f"results directory not found: {results}")
+    runs = []
+    for method_dir in sorted(p for p in results.iterdir() if p.is_dir()):
+        for seed_dir in method_dir.iterdir():
+            m = _SEED_DIR.match(seed_dir.name)
+            if m and (seed_dir / "config.json").is_file():
+                meta = _read_json(seed_dir / "config.json")
+                runs.append(Run(method_dir.name, int(m.group(1)), seed_dir, meta))
+    return sorted(runs, key=lambda r: (r.method, r.seed))
+
+
+def require_runs(results: Path) -> list[Run]:
+    """Like :func:`find_runs`, but an empty tree is a user-facing error."""
+    runs = find_runs(results)
+    if not runs:
+        raise DqnRobotError(
+            f"no runs under {results} (expected {results}/<method>/seed-<k>/config.json); "
+            "train first with `dqnrobot run <method>`"
+        )
+    return runs
+
+
+def methods_of(runs: list[Run]) -> list[str]:
+    """The method names of ``runs``, in display order (a, b, c, d, then the rest by name)."""
+    names = {r.method for r in runs}
+    known = [m for m in METHOD_LABELS if m in names]
+    return known + sorted(names - set(known))
+
+
+def read_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    """Read one results CSV and check that it has ``columns``.
+
+    Args:
+        path: the CSV file.
+        columns: the columns the contract promises; extra columns are kept.
+
+    Raises:
+        DqnRobotError: when the file is missing, unreadable, or lacks a column.
+    """
+    try:
+        df = pd.read_csv(path)
+    except FileNotFoundError:
+        raise DqnRobotError(f"missing results file: {path}") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise DqnRobotError(f"malformed CSV {path}: {str(e).splitlines()[0]}") from None
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise DqnRobotError(f"{path} lacks columns: {', '.join(missing)}")
+    for col in ("collided", "reuse_fired"):
+        # Written by Python's csv module as True/False, by pandas as True/False or 1/0: one dtype.
+        if col in df.columns:
+            df[col] = _as_bool(df[col], path, col)
+    return df
+
+
+def _as_bool(s: pd.Series, path: Path, col: str) -> pd.Series:
+    if s.dtype == bool:
+        return s
+    mapping = {"true": True, "false": False, "1": True, "0": False, "1.0": True, "0.0": False}
+    out = s.astype(str).str.strip().str.lower().map(mapping)
+    if out.isna().any():
+        bad = s[out.isna()].iloc[0]
+        raise DqnRobotError(f"{path}: column {col} holds {bad!r}, expected True/False")
+    return out.astype(bool)
+
+
+def _load_per_run(runs: list[Run], name: str, columns: tuple[str, ...]) -> pd.DataFrame:
+    frames = []
+    for run in runs:
+        path = run.file(name)
+        if not path.is_file():
+            continue
+        df = read_csv(path, columns)
+        df.insert(0, "seed", run.seed)
+        df.insert(0, "method", run.method)
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame(columns=["method", "seed", *columns])
+    return pd.concat(frames, ignore_index=True)
+
+
+def load_evals(runs: list[Run]) -> pd.DataFrame:
+    """All evals.csv rows with ``method``, ``seed`` and ``test_number`` (1, 2, ... per run).
+
+    ``test_number`` is the rank of ``test`` within a run, so the analysis does not depend on
+    whether the loop counts tests from 0 or 1; the paper's Fig. 8 counts from 1.
+    """
+    df = _load_per_run(runs, "evals.csv", EVALS_COLUMNS)
+    if len(df):
+        df = df.sort_values(["method", "seed", "test"], kind="stable").reset_index(drop=True)
+        df["test_number"] = df.groupby(["method", "seed"])["test"].rank(method="dense").astype(int)
+    else:
+        df["test_number"] = pd.Series(dtype=int)
+    return df
+
+
+def load_train(runs: list[Run]) -> pd.DataFrame:
+    """All train.csv rows with ``method`` and ``seed`` columns."""
+    return _load_per_run(runs, "train.csv", TRAIN_COLUMNS)
+
+
+def load_trajectories(runs: list[Run]) -> pd.DataFrame:
+    """All trajectories.csv rows with ``method``, ``seed`` and ``v`` = max_a Q(s, a)."""
+    df = _load_per_run(runs, "trajectories.csv", TRAJECTORY_COLUMNS)
+    df["v"] = df[list(Q_COLUMNS)].max(axis=1) if len(df) else pd.Series(dtype=float)
+    return df
+
+
+def eval_paths(results: Path, method: str, track: str) -> tuple[Path, Path]:
+    """``(eval-<track>.csv, eval-<track>-trajectories.csv)`` of one method."""
+    stem = track_stem(track)
+    d = Path(results) / method
+    return d / f"eval-{stem}.csv", d / f"eval-{stem}-trajectories.csv"
+
+
+def load_eval(results: Path, method: str, track: str) -> pd.DataFrame | None:
+    """The Experiment-2 summary of one method on one course, or None when it was not run."""
+    path, _ = eval_paths(results, method, track)
+    return read_csv(path, EVAL_COLUMNS) if path.is_file() else None
+
+
+def load_eval_trajectories(results: Path, method: str, track: str) -> pd.DataFrame | None:
+    """The Experiment-2 per-step rows (with ``v``) of one method on one course, or None."""
+    _, path = eval_paths(results, method, track)
+    if not path.is_file():
+        return None
+    df = read_csv(path, EVAL_TRAJECTORY_COLUMNS)
+    df["v"] = df[list(Q_COLUMNS)].max(axis=1)
+    return df
+
+
+def atomic_write_csv(df: pd.DataFrame, path: Path) -> Path:
+    """Write ``df`` to ``path`` so that a reader never sees half a file (temp file + os.replace)."""
+    return atomic_write_text(df.to_csv(index=False), path)
+
+
+def atomic_write_text(text: str, path: Path) -> Path:
+    """Write ``text`` to ``path`` atomically: a temp file in the same folder, then os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -1,0 +1,105 @@
+"""``dqnrobot bench env``: how fast the world runs, single thread, and where the time goes.
+
+Rates are per second of this process's CPU time (``time.process_time``) with OpenCV held to one
+thread, so that other work on a shared machine does not distort them; the wall-clock rate of the
+main measurement is printed beside it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import cv2
+import numpy as np
+
+from dqnrobot.env import RobotEnv, make_env
+from dqnrobot.world.sensors import read_sensors
+
+#: The paper's protocol is 260,000 steps per run; at this rate the world costs ~2 min of it.
+TARGET_STEPS_PER_S = 2000.0
+
+
+def _rate(n: int, fn: Callable[[int], Any]) -> float:
+    """Calls per second of ``fn(i)`` over ``n`` calls."""
+    t0 = time.process_time()
+    for i in range(n):
+        fn(i)
+    return n / (time.process_time() - t0)
+
+
+def _drive(env: Any, steps: int, seed: int) -> tuple[float, float, int]:
+    """(CPU, wall) env steps per second of a random policy, and its number of resets.
+
+    The policy restarts by recovery after each collision (as learning does), so the rate
+    includes the resets: about one per 25 steps, far more often than a trained policy.
+    """
+    actions = np.random.default_rng(seed).integers(0, 4, steps)
+    env.reset(seed=seed)
+    resets = 0
+    t0, w0 = time.process_time(), time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(int(a))
+        if terminated or truncated:
+            env.reset(options={"start": "recover"})
+            resets += 1
+    return steps / (time.process_time() - t0), steps / (time.perf_counter() - w0), resets
+
+
+def bench_env(steps: int = 3000) -> dict[str, float]:
+    """Measure env steps/s (physics + sensors + camera) and its parts, and render frames/s.
+
+    Args:
+        steps: env steps of the main measurement (the parts use the same count).
+
+    Returns:
+        a dict of rates per CPU second: ``env_steps_per_s`` (RobotEnv under a random policy,
+        resets included; ``env_steps_wall_per_s`` the same per wall second, ``resets_in_run``
+        how many), ``paper_env_steps_per_s`` (make_env: + gray + frame stack),
+        ``env_steps_no_reset_per_s``, ``reset_per_s``, ``physics_per_s``,
+        ``space_rebuild_per_s``, ``sensors_per_s``, ``camera_frames_per_s``, ``offset_per_s``,
+        ``render_frames_per_s``; printed too.
+    """
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _bench(steps)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _bench(steps: int) -> dict[str, float]:
+    env = RobotEnv("figure8", camera="body", max_episode_steps=1000, render_mode="rgb_array")
+    out: dict[str, float] = {}
+    out["env_steps_per_s"], wall, resets = _drive(env, steps, seed=0)
+    out["env_steps_wall_per_s"] = wall
+    out["resets_in_run"] = float(resets)
+    out["paper_env_steps_per_s"], _, _ = _drive(make_env("figure8", "body", 1000), steps, seed=0)
+
+    x, y, h = env.track.train_starts[0]
+    env.reset(options={"pose": (x, y, h)})
+    # forward/backward pairs in the open crossing: stepping without resets (a trained policy)
+    out["env_steps_no_reset_per_s"] = _rate(steps, lambda i: env.step(0 if i % 2 == 0 else 3))
+    out["reset_per_s"] = _rate(max(1, steps // 20), lambda i: env.reset(options={"start": "train"}))
+    physics = env.physics
+    x, y, h = env.track.train_starts[0]
+    physics.reset(x, y, h)
+    # forward/backward pairs keep the robot in the open crossing, away from walls
+    out["physics_per_s"] = _rate(steps, lambda i: physics.step(0 if i % 2 == 0 else 3))
+    out["space_rebuild_per_s"] = _rate(max(1, steps // 20), lambda i: physics.reset(x, y, h))
+    space, r = physics.space, physics.spec.radius
+    out["sensors_per_s"] = _rate(steps, lambda i: read_sensors(space, x, y, h + 1e-3 * i, r))
+    cam = env.camera
+    out["camera_frames_per_s"] = _rate(steps, lambda i: cam.render(x, y, h + 1e-3 * i))
+    out["offset_per_s"] = _rate(steps, lambda i: env.track.offset(x + 1e-5 * i, y))
+    env.reset(seed=0)
+    for _ in range(50):
+        env.step(0 if env.steps % 2 == 0 else 3)
+    out["render_frames_per_s"] = _rate(max(1, steps // 10), lambda i: env.render())
+
+    for key, value in out.items():
+        print(f"{key:26s} {value:10.0f}")
+    verdict = "meets" if out["env_steps_per_s"] >= TARGET_STEPS_PER_S else "is below"
+    print(f"env steps/s {verdict} the target of {TARGET_STEPS_PER_S:.0f}")
+    return out

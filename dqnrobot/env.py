@@ -1,0 +1,482 @@
+"""The gymnasium environment: the robot on a course, seen through its camera.
+
+``RobotEnv`` gives the raw (30, 50, 3) RGB camera frame; ``make_env`` (and the registered ids
+``dqnrobot/Figure8-v0``, ``dqnrobot/Concave-v0``) add gymnasium's TimeLimit, GrayscaleObservation
+and FrameStackObservation(2), the paper's state ``{phi_t, phi_{t-1}}`` as a (2, 30, 50) uint8
+array. ``snapshot``/``restore`` carry a whole (wrapped) env mid-episode through ``torch.save``.
+
+Reward (paper §4.3), checked in this order: -20 when the robot touched a wall during the action
+(a collision also ends the episode), else -10 when the action was "backward", else +10 when the
+robot is far from the wall (every sensor reads >= ``FAR_DISTANCE``), else 0. A collision wins
+over backward because it is the outcome the agent must learn to avoid above all (and Profit
+Sharing keys on the -20); backward wins over "far" so that reversing is never rewarded.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.wrappers import (
+    FrameStackObservation,
+    GrayscaleObservation,
+    OrderEnforcing,
+    TimeLimit,
+)
+
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, Camera
+from dqnrobot.world.physics import BACKWARD, Physics, RobotSpec, wrap_angle
+from dqnrobot.world.sensors import read_sensors
+from dqnrobot.world.track import Track, load_track
+
+Pose = tuple[float, float, float]
+
+REWARD_FAR = 10.0
+REWARD_BACKWARD = -10.0
+REWARD_COLLISION = -20.0
+#: "Far from the wall": the smallest of the 8 sensor readings is at least this (m). On a straight
+#: the side sensors read 0.30 - 0.08 - |offset|, so 0.12 m means the centre is within 0.10 m of
+#: the center line (and nothing ahead is closer than 0.12 m).
+FAR_DISTANCE = 0.12
+#: Recovery after a collision: back up until the centre is this close to the center line (m) ...
+RECOVER_TOLERANCE = 0.03
+#: ... or for at most this many backward actions (1.0 m), then place it on the line.
+RECOVER_MAX_STEPS = 20
+#: ... or until a backward action brings it less than this much closer (m); then it is placed on
+#: the nearest center-line point.
+RECOVER_MIN_GAIN = 0.001
+#: Top-down render size (pixels) of the longer arena side.
+RENDER_SIZE = 400
+
+_START_KINDS = ("train", "test", "recover")
+_OPTION_KEYS = ("start", "index", "pose")
+#: The trail and robot colours of the top-down picture (RGB).
+_TRAIL_RGB = (230, 60, 40)
+_ROBOT_RGB = (30, 60, 210)
+_MARK_RGB = (255, 255, 255)
+
+
+class RobotEnv(gym.Env):
+    """The two-wheeled robot on a course; the observation is its RGB camera frame.
+
+    Args:
+        track: a course name (``"figure8"``, ``"concave"``), a course file path, or a Track.
+        camera: the camera mount, ``"body"`` (sees its own body) or ``"nobody"``.
+        max_episode_steps: ``truncated`` becomes True at this many steps (None: never).
+        render_mode: None or ``"rgb_array"`` (a top-down picture of course, robot and trail).
+
+    Raises:
+        DqnRobotError: an unknown course, camera mount or render mode, or a bad step cap.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        track: str | Path | Track = "figure8",
+        camera: str = "body",
+        max_episode_steps: int | None = 1000,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise DqnRobotError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool)
+            or not isinstance(max_episode_steps, int)
+            or max_episode_steps < 1
+        ):
+            raise DqnRobotError(f"max_episode_steps must be an int >= 1, got {max_episode_steps!r}")
+        self.track = track if isinstance(track, Track) else load_track(track)
+        self.mount = camera
+        self.camera = Camera(
+            camera,
+            self.track.walls,
+            self.track.floor,
+            self.track.floor_resolution,
+            self.track.wall_height,
+        )
+        self.render_mode = render_mode
+        self.max_episode_steps = max_episode_steps
+        self.spec_robot = RobotSpec()
+        self.physics = Physics(self.track.walls, self.spec_robot)
+        self.observation_space = spaces.Box(0, 255, (IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
+        self.action_space = spaces.Discrete(4)
+        self.steps = 0
+        self.trail: list[tuple[float, float]] = []
+        #: Backward actions taken by the last ``{"start": "recover"}`` reset (not experience).
+        self.recover_steps = 0
+        self._has_pose = False
+        self._picture: np.ndarray | None = None
+        x, y, h = self.track.train_starts[0]
+        self.physics.reset(x, y, h)
+
+    # --- gymnasium API ---------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode.
+
+        Args:
+            seed: seeds the env's RNG (start directions) when given.
+            options: ``{"start": "train"}`` (default: the training start, random of its
+                directions), ``{"start": "test"}`` (random of the test poses),
+                ``{"start": "train"|"test", "index": i}``, ``{"pose": (x, y, heading)}``, or
+                ``{"start": "recover"}`` (back up from where the last episode ended until
+                roughly on the center line, then face one of the two road directions at random).
+
+        Raises:
+            DqnRobotError: an unknown option, start kind or index.
+        """
+        super().reset(seed=seed)
+        pose = self._start_pose(options or {})
+        self.physics.reset(*pose)
+        self._has_pose = True
+        self.steps = 0
+        x, y, h = self.physics.pose
+        self.trail = [(x, y)]
+        obs = self.camera.render(x, y, h)
+        return obs, self._info(x, y, h, False)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Drive one action.
+
+        Args:
+            action: 0 forward, 1 turn right, 2 turn left, 3 backward.
+
+        Returns:
+            ``(obs, reward, terminated, truncated, info)``; terminated on a collision,
+            truncated at ``max_episode_steps``.
+        """
+        a = int(action)
+        if not 0 <= a <= 3:
+            raise DqnRobotError(f"action must be 0..3, got {action!r}")
+        collided = self.physics.step(a)
+        self.steps += 1
+        x, y, h = self.physics.pose
+        self.trail.append((x, y))
+        info = self._info(x, y, h, collided)
+        if collided:
+            reward = REWARD_COLLISION
+        elif a == BACKWARD:
+            reward = REWARD_BACKWARD
+        elif info["far"]:
+            reward = REWARD_FAR
+        else:
+            reward = 0.0
+        truncated = self.max_episode_steps is not None and self.steps >= self.max_episode_steps
+        return self.camera.render(x, y, h), reward, collided, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """The top-down picture (RGB uint8, y up) with ``render_mode="rgb_array"``, else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._picture is None:
+            self._picture = course_picture(self.track)
+        img = self._picture.copy()
+        draw_robot(img, self.track, self.physics.pose, self.trail, self.spec_robot.radius)
+        return img
+
+    # --- helpers ---------------------------------------------------------------------------
+
+    def _info(self, x: float, y: float, h: float, collided: bool) -> dict[str, Any]:
+        sensors = read_sensors(self.physics.space, x, y, h, self.spec_robot.radius)
+        return {
+            "pose": (x, y, h),
+            "sensors": tuple(sensors.tolist()),
+            "collided": collided,
+            "far": bool(sensors.min() >= FAR_DISTANCE),
+            "offset": self.track.offset(x, y),
+        }
+
+    def _start_pose(self, options: dict[str, Any]) -> Pose:
+        for key in options:
+            if key not in _OPTION_KEYS:
+                raise DqnRobotError(
+                    f"unknown reset option {key!r}; known: {', '.join(_OPTION_KEYS)}"
+                )
+        if "pose" in options:
+            if "start" in options or "index" in options:
+                raise DqnRobotError("reset option 'pose' cannot be combined with 'start'/'index'")
+            p = options["pose"]
+            try:
+                x, y, h = (float(v) for v in p)
+            except (TypeError, ValueError):
+                raise DqnRobotError(
+                    f"reset option 'pose' must be (x, y, heading), got {p!r}"
+                ) from None
+            if not all(math.isfinite(v) for v in (x, y, h)):
+                raise DqnRobotError(f"reset option 'pose' must be finite, got {p!r}")
+            return x, y, h
+        kind = options.get("start", "train")
+        if kind not in _START_KINDS:
+            raise DqnRobotError(
+                f"reset option 'start' must be one of {', '.join(_START_KINDS)}, got {kind!r}"
+            )
+        if kind == "recover":
+            if "index" in options:
+                raise DqnRobotError("reset option 'index' does not apply to start='recover'")
+            if self._has_pose:
+                return self._recover()
+            kind = "train"  # nothing to recover from yet: the first episode starts normally
+        poses = self.track.train_starts if kind == "train" else self.track.test_starts
+        if "index" in options:
+            i = options["index"]
+            if (
+                isinstance(i, bool)
+                or not isinstance(i, int | np.integer)
+                or not 0 <= i < len(poses)
+            ):
+                raise DqnRobotError(
+                    f"reset option 'index' must be an int in 0..{len(poses) - 1} for "
+                    f"start={kind!r}, got {i!r}"
+                )
+            return poses[int(i)]
+        return poses[int(self.np_random.integers(len(poses)))]
+
+    def _recover(self) -> Pose:
+        """Back up physically from the current pose towards the center line, pick a direction."""
+        physics, track = self.physics, self.track
+        x, y, _ = physics.pose
+        offset = track.offset(x, y)
+        self.recover_steps = 0
+        while offset >= RECOVER_TOLERANCE and self.recover_steps < RECOVER_MAX_STEPS:
+            physics.step(BACKWARD)
+            self.recover_steps += 1
+            x, y, _ = physics.pose
+            new = track.offset(x, y)
+            # not getting closer (parallel to the line, or past it): backing up will not get there
+            stuck = new > offset - RECOVER_MIN_GAIN
+            offset = new
+            if stuck:
+                break
+        px, py, tangent, dist = track.nearest(x, y)
+        if dist >= RECOVER_TOLERANCE:
+            x, y = px, py  # stuck (e.g. scraping along a wall): place it on the line
+        # One of the two road directions, not a random absolute one: inside a loop most
+        # absolute directions face a wall a few centimetres away.
+        flip = int(self.np_random.integers(2))
+        return x, y, wrap_angle(tangent + math.pi * flip)
+
+    # --- snapshot support --------------------------------------------------------------------
+
+    def get_state(self) -> dict[str, Any]:
+        """The env's own state as plain Python values (see :func:`snapshot`)."""
+        return {
+            "body": self.physics.state(),
+            "normals": [list(n) for n in self.physics._normals],
+            "steps": self.steps,
+            "trail": [list(p) for p in self.trail],
+            "has_pose": self._has_pose,
+            "recover_steps": self.recover_steps,
+            "rng": _rng_state(self.np_random),
+            "rng_seed": self._np_random_seed,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_state` returned (rebuilds the physics space).
+
+        Args:
+            state: a dict from :meth:`get_state`.
+        """
+        self.physics.set_state(state["body"])
+        self.physics._normals[:] = [tuple(n) for n in state["normals"]]
+        self.steps = int(state["steps"])
+        self.trail = [(float(a), float(b)) for a, b in state["trail"]]
+        self._has_pose = bool(state["has_pose"])
+        self.recover_steps = int(state["recover_steps"])
+        self.np_random.bit_generator.state = _rng_from_plain(state["rng"])
+        self._np_random_seed = state["rng_seed"]
+
+
+def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    # PCG64's state is a dict of ints and strings; ints above 2**63 are kept as decimal strings
+    # so the snapshot also survives formats without big integers
+    def plain(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: plain(e) for k, e in v.items()}
+        if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2**63:
+            return {"bigint": str(v)}
+        return v
+
+    return plain(rng.bit_generator.state)
+
+
+def _rng_from_plain(state: dict[str, Any]) -> dict[str, Any]:
+    def back(v: Any) -> Any:
+        if isinstance(v, dict):
+            if set(v) == {"bigint"}:
+                return int(v["bigint"])
+            return {k: back(e) for k, e in v.items()}
+        return v
+
+    return back(state)
+
+
+# --- pictures ---------------------------------------------------------------------------------
+
+
+def picture_scale(track: Track, size: int = RENDER_SIZE) -> float:
+    """Pixels per metre of the top-down picture whose longer side is ``size`` pixels.
+
+    Args:
+        track: the course.
+        size: pixels of the longer arena side.
+    """
+    return size / max(track.arena)
+
+
+def course_picture(track: Track, size: int = RENDER_SIZE) -> np.ndarray:
+    """Top-down RGB picture of a course (y up): gray floor, white center line, black walls.
+
+    Args:
+        track: the course.
+        size: pixels of the longer arena side.
+    """
+    s = picture_scale(track, size)
+    w, h = round(track.arena[0] * s), round(track.arena[1] * s)
+    img = cv2.resize(np.ascontiguousarray(track.floor[::-1]), (w, h), interpolation=cv2.INTER_AREA)
+    pts = _to_px(track.walls.reshape(-1, 2), track, s).reshape(-1, 2, 2)
+    cv2.polylines(img, list(pts), False, (0, 0, 0), max(1, round(0.01 * s)), cv2.LINE_AA, 4)
+    return img
+
+
+def _to_px(xy: np.ndarray, track: Track, s: float) -> np.ndarray:
+    """World (x, y) -> cv2 fixed-point pixel coordinates (4 fractional bits) of the picture."""
+    height = track.arena[1] * s
+    px = np.empty_like(np.asarray(xy, dtype=np.float64))
+    px[..., 0] = xy[..., 0] * s
+    px[..., 1] = height - xy[..., 1] * s
+    return np.round(px * 16).astype(np.int32)
+
+
+def draw_robot(
+    img: np.ndarray,
+    track: Track,
+    pose: Pose,
+    trail: list[tuple[float, float]] | None = None,
+    radius: float = 0.08,
+) -> None:
+    """Draw the trail, the robot's blue disc and a heading mark onto a course picture, in place.
+
+    Args:
+        img: a picture from :func:`course_picture` of the same course.
+        track: the course.
+        pose: (x, y, heading) of the robot.
+        trail: the centre's earlier positions, oldest first.
+        radius: body radius (m).
+    """
+    s = img.shape[0] / track.arena[1]
+    if trail is not None and len(trail) > 1:
+        pts = _to_px(np.asarray(trail), track, s)
+        cv2.polylines(img, [pts], False, _TRAIL_RGB, max(1, round(0.008 * s)), cv2.LINE_AA, 4)
+    x, y, h = pose
+    c = _to_px(np.array([[x, y]]), track, s)[0]
+    tip = _to_px(np.array([[x + radius * math.cos(h), y + radius * math.sin(h)]]), track, s)[0]
+    cv2.circle(img, tuple(c), round(radius * s * 16), _ROBOT_RGB, -1, cv2.LINE_AA, 4)
+    cv2.line(img, tuple(c), tuple(tip), _MARK_RGB, max(1, round(0.015 * s)), cv2.LINE_AA, 4)
+
+
+# --- the paper's state, snapshots ------------------------------------------------------------
+
+
+def make_env(
+    track: str | Path | Track = "figure8",
+    camera: str = "body",
+    max_steps: int = 1000,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """The paper's env: RobotEnv + TimeLimit + GrayscaleObservation + FrameStackObservation(2).
+
+    Args:
+        track: a course name, course file path, or Track.
+        camera: the camera mount, ``"body"`` or ``"nobody"``.
+        max_steps: the step cap (``truncated`` at this many steps).
+        render_mode: None or ``"rgb_array"``.
+
+    Returns:
+        an env whose observation is (2, 30, 50) uint8: ``obs[-1]`` the newest frame, ``obs[0]``
+        the previous one (at reset both are the first frame).
+    """
+    env: gym.Env = RobotEnv(track, camera, max_episode_steps=max_steps, render_mode=render_mode)
+    env = TimeLimit(env, max_steps)
+    return _paper_wrappers(env)
+
+
+def _paper_wrappers(env: gym.Env) -> gym.Env:
+    env = GrayscaleObservation(env, keep_dim=False)
+    return FrameStackObservation(env, stack_size=2)
+
+
+def _chain(env: gym.Env) -> list[gym.Env]:
+    out = [env]
+    while isinstance(out[-1], gym.Wrapper):
+        out.append(out[-1].env)
+    if not isinstance(out[-1], RobotEnv):
+        raise DqnRobotError(f"not a dqnrobot env: the innermost env is {type(out[-1]).__name__}")
+    return out
+
+
+def snapshot(env: gym.Env) -> dict[str, Any]:
+    """The whole state of a (wrapped) RobotEnv mid-episode, as plain Python values.
+
+    Holds the body's pose and velocities, the step counters of RobotEnv and TimeLimit, the
+    frame-stack contents, the trail and the RNG state; ``torch.save`` +
+    ``torch.load(weights_only=True)`` round-trip it.
+
+    Args:
+        env: a RobotEnv or any gymnasium wrapper chain around one (``make_env``, ``gym.make``).
+    """
+    layers = []
+    for e in _chain(env):
+        state: dict[str, Any] = {"type": type(e).__name__}
+        if isinstance(e, RobotEnv):
+            state["env"] = e.get_state()
+        elif isinstance(e, TimeLimit):
+            state["elapsed_steps"] = e._elapsed_steps
+        elif isinstance(e, FrameStackObservation):
+            state["frames"] = [np.asarray(f).tolist() for f in e.obs_queue]
+        elif isinstance(e, OrderEnforcing):
+            state["has_reset"] = e._has_reset
+        layers.append(state)
+    return {"kind": "dqnrobot-env", "version": 1, "layers": layers}
+
+
+def restore(env: gym.Env, state: dict[str, Any]) -> None:
+    """Put a snapshot into an env built the same way; the next steps then repeat the original's.
+
+    Args:
+        env: an env with the same wrapper chain as the one the snapshot came from.
+        state: a dict from :func:`snapshot`.
+
+    Raises:
+        DqnRobotError: the snapshot is not one, or its wrapper chain differs from ``env``'s.
+    """
+    if not isinstance(state, dict) or state.get("kind") != "dqnrobot-env":
+        raise DqnRobotError("not an env snapshot (made by dqnrobot.env.snapshot)")
+    chain = _chain(env)
+    layers = state["layers"]
+    have = [type(e).__name__ for e in chain]
+    want = [layer["type"] for layer in layers]
+    if have != want:
+        raise DqnRobotError(f"snapshot wrappers {want} do not match the env's {have}")
+    for e, layer in zip(chain, layers, strict=True):
+        if isinstance(e, RobotEnv):
+            e.set_state(layer["env"])
+        elif isinstance(e, TimeLimit):
+            e._elapsed_steps = layer["elapsed_steps"]
+        elif isinstance(e, FrameStackObservation):
+            space = e.env.observation_space
+            frames = [
+                np.asarray(f, dtype=space.dtype).reshape(space.shape) for f in layer["frames"]
+            ]
+            e.obs_queue = deque(frames, maxlen=e.stack_size)
+        elif isinstance(e, OrderEnforcing):
+            e._has_reset = layer["has_reset"]

@@ -1,0 +1,243 @@
+"""Experiment 2 (§6.2): trained networks, unchanged and greedy, from every test start of a course.
+
+``evaluate_method("method-d", "concave", results)`` drives each seed's final TARGET network (the
+one the test runs of training drive with, SPEC §2) from every test pose of the course, each run
+up to that seed's ``test_max_steps``, and writes
+
+    results/<method>/eval-<track>.csv               seed, start_index, reward, steps, collided,
+                                                    far_share, left_turns, right_turns
+    results/<method>/eval-<track>-trajectories.csv  seed + the trajectories.csv columns (test = -1)
+
+Both are written atomically. The per-step rows follow the loop's test runs exactly (pose, minimum
+sensor reading and Q-values of the state where the action was chosen, then its reward and
+collision), so the figures read them like trajectories.csv.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from dqnrobot.analysis.results import (
+    EVAL_COLUMNS,
+    EVAL_TRAJECTORY_COLUMNS,
+    Run,
+    atomic_write_csv,
+    eval_paths,
+    find_runs,
+)
+from dqnrobot.errors import DqnRobotError
+
+#: The rows of eval-<track>-trajectories.csv belong to no test run of the training.
+EVAL_TEST = -1
+#: Actions counted as turns (ARCHITECTURE.md: 1 turn right, 2 turn left).
+TURN_RIGHT, TURN_LEFT = 1, 2
+
+#: Called once per state of an episode with ``(obs, q, info, env)``: the video hooks in here.
+StepHook = Callable[[np.ndarray, np.ndarray, dict[str, Any], Any], None]
+
+
+@dataclass
+class Episode:
+    """One greedy episode.
+
+    Attributes:
+        reward: accumulated reward.
+        steps: actions taken.
+        collided: whether it ended on a wall.
+        far_share: share of steps that ended far from the wall (info["far"]).
+        left_turns: how often action 2 (turn left) was taken.
+        right_turns: how often action 1 (turn right) was taken.
+        rows: one dict per step with the trajectories.csv columns (without ``test``).
+    """
+
+    reward: float = 0.0
+    steps: int = 0
+    collided: bool = False
+    far_share: float = 0.0
+    left_turns: int = 0
+    right_turns: int = 0
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+
+def load_target_network(model_path: Path) -> torch.nn.Module:
+    """The final target network stored in a run's model.pt, in eval mode on the CPU.
+
+    Raises:
+        DqnRobotError: when model.pt is unreadable or holds no matching ``target`` state dict.
+    """
+    from dqnrobot.agent.network import QNetwork
+
+    try:
+        state = torch.load(model_path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for a truncated or foreign file
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DqnRobotError(f"cannot read {model_path}: {reason}") from None
+    if not isinstance(state, dict) or not isinstance(state.get("target"), dict):
+        raise DqnRobotError(f"{model_path} holds no 'target' network state")
+    net = QNetwork()
+    try:
+        net.load_state_dict(state["target"])
+    except RuntimeError as e:
+        raise DqnRobotError(f"{model_path}: target network does not fit QNetwork ({e})") from None
+    return net.eval()
+
+
+@contextlib.contextmanager
+def single_thread() -> Iterator[None]:
+    """Run torch on one thread inside the block, then restore the previous setting.
+
+    One state at a time through a 185k-parameter net is far too little work to split: on a
+    loaded machine the thread hand-offs made each forward pass ~10x slower than one thread.
+    """
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
+
+
+def greedy_q(net: torch.nn.Module, obs: np.ndarray) -> np.ndarray:
+    """Q-values (4,) of one stacked observation (2, 30, 50)."""
+    with torch.inference_mode():
+        return net(torch.from_numpy(np.ascontiguousarray(obs))[None]).numpy()[0].astype(float)
+
+
+def run_episode(
+    env: Any, net: torch.nn.Module, start_index: int, hook: StepHook | None = None
+) -> Episode:
+    """Drive ``net`` greedily from test start ``start_index`` until a collision or the step cap.
+
+    Args:
+        env: an env from ``make_env(track, camera, max_steps=...)``; its cap ends the episode.
+        net: the Q-network; the action is ``argmax_a Q(s, a)`` (ties: the lowest action).
+        start_index: index into the course's test start poses.
+        hook: called with ``(obs, q, info, env)`` for every state, the final one included
+            (its ``q`` is computed too, so a video can show it).
+    """
+    obs, info = env.reset(seed=start_index, options={"start": "test", "index": start_index})
+    ep = Episode()
+    far = 0
+    while True:
+        q = greedy_q(net, obs)
+        if hook is not None:
+            hook(obs, q, info, env)
+        action = int(np.argmax(q))
+        x, y, heading = info["pose"]
+        min_sensor = float(np.min(info["sensors"]))
+        obs, reward, terminated, truncated, info = env.step(action)
+        collided = bool(info["collided"])
+        ep.rows.append(
+            {
+                "start_index": start_index,
+                "t": ep.steps,
+                "x": float(x),
+                "y": float(y),
+                "heading": float(heading),
+                "action": action,
+                "reward": float(reward),
+                "collided": collided,
+                "min_sensor": min_sensor,
+                "q0": q[0],
+                "q1": q[1],
+                "q2": q[2],
+                "q3": q[3],
+            }
+        )
+        ep.reward += float(reward)
+        ep.steps += 1
+        far += bool(info["far"])
+        ep.left_turns += action == TURN_LEFT
+        ep.right_turns += action == TURN_RIGHT
+        if terminated or truncated:
+            ep.collided = collided
+            ep.far_share = far / ep.steps
+            if hook is not None:
+                hook(obs, greedy_q(net, obs), info, env)
+            return ep
+
+
+def trained_runs(results: Path, method: str) -> list[Run]:
+    """The runs of ``method`` under ``results`` that have a model.pt.
+
+    Raises:
+        DqnRobotError: when there is none.
+    """
+    runs = [r for r in find_runs(results) if r.method == method and r.file("model.pt").is_file()]
+    if not runs:
+        raise DqnRobotError(
+            f"no trained runs of {method} under {results} (expected "
+            f"{Path(results) / method}/seed-<k>/model.pt); train first with `dqnrobot run {method}`"
+        )
+    return runs
+
+
+def evaluate_method(method: str, track: str = "concave", results: Path = Path("results")) -> Path:
+    """Experiment 2: every trained seed of ``method``, greedily, from every test start of ``track``.
+
+    Args:
+        method: the method's results-folder name (``method-d``).
+        track: a course name (``concave``, ``figure8``) or the path of a course file.
+        results: the results directory.
+
+    Returns:
+        The path of ``results/<method>/eval-<track>.csv`` (the per-step rows go beside it to
+        ``eval-<track>-trajectories.csv``).
+
+    Raises:
+        DqnRobotError: no trained runs, an unknown course, or an unreadable model.pt.
+    """
+    from dqnrobot.world.track import load_track
+
+    results = Path(results)
+    runs = trained_runs(results, method)
+    n_starts = len(load_track(track).test_starts)
+    summary, steps = [], []
+    with single_thread():
+        for run in runs:
+            summary_run, steps_run = _evaluate_run(run, track, n_starts)
+            summary += summary_run
+            steps += steps_run
+    summary_path, traj_path = eval_paths(results, method, track)
+    # The trajectories first: a reader that sees the new summary also finds its steps.
+    atomic_write_csv(pd.DataFrame(steps, columns=list(EVAL_TRAJECTORY_COLUMNS)), traj_path)
+    return atomic_write_csv(pd.DataFrame(summary, columns=list(EVAL_COLUMNS)), summary_path)
+
+
+def _evaluate_run(
+    run: Run, track: str, n_starts: int
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(summary rows, per-step rows) of one seed from every one of ``n_starts`` test starts."""
+    from dqnrobot.env import make_env
+
+    net = load_target_network(run.file("model.pt"))
+    cap = int(run.config.get("test_max_steps", 300))
+    env = make_env(track, run.config.get("camera", "body"), max_steps=cap)
+    summary, steps = [], []
+    try:
+        for i in range(n_starts):
+            ep = run_episode(env, net, i)
+            summary.append(
+                {
+                    "seed": run.seed,
+                    "start_index": i,
+                    "reward": ep.reward,
+                    "steps": ep.steps,
+                    "collided": ep.collided,
+                    "far_share": ep.far_share,
+                    "left_turns": ep.left_turns,
+                    "right_turns": ep.right_turns,
+                }
+            )
+            steps += [{"seed": run.seed, "test": EVAL_TEST, **row} for row in ep.rows]
+    finally:
+        env.close()
+    return summary, steps

@@ -1,0 +1,513 @@
+"""Many seeds of one method: finished runs are skipped, unfinished ones resume, ``jobs`` train at a
+time, each in its own process (spawn), with a progress bar per run fed through a queue; or each
+as a Ray task (``backend="ray"``), its files sent back to the driver.
+
+Everything that can be wrong with the request (the method, the overrides, a run folder of another
+config, a folder another process trains) is found before anything is written.
+"""
+
+from __future__ import annotations
+
+import os
+import queue as queue_mod
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dqnrobot.config import Config, load_config, method_name
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
+
+
+@dataclass(frozen=True)
+class _Job:
+    method: str
+    seed: int
+    run_dir: Path
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def threads_per_job(jobs: int, cpus: int | None = None) -> int:
+    """Torch threads for each of ``jobs`` concurrent runs, so that they do not fight for cores:
+    ``max(1, cpus // jobs)``, capped by ``OMP_NUM_THREADS`` when that is set (the usual way to
+    tell a program how many threads it may use on a shared machine).
+
+    Args:
+        jobs: runs at a time, >= 1.
+        cpus: cores to share (default: ``os.cpu_count()``).
+    """
+    n = max(1, (cpus or os.cpu_count() or 1) // jobs)
+    cap = os.environ.get("OMP_NUM_THREADS", "")
+    if cap.isdigit() and int(cap) >= 1:
+        n = min(n, int(cap))
+    return n
+
+
+def _die_with_parent(parent: int) -> None:
+    # A worker whose driver was killed (SIGKILL leaves no chance to clean up) must not train on
+    # unseen and hold the run's lock: ask Linux to kill it with its parent.
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if os.getppid() != parent:  # the driver died before the line above took effect
+        os._exit(1)
+
+
+def _worker(
+    config: Config, job: _Job, protocol: str | None, threads: int, q: Any, parent: int
+) -> None:
+    """The body of one spawned process: train one seed, tell the driver how it went."""
+    _die_with_parent(parent)
+    import torch
+
+    torch.set_num_threads(threads)
+    from dqnrobot.experiment.loop import train_seed
+
+    def progress(d: dict[str, Any]) -> None:
+        q.put(("progress", job.seed, d))
+
+    try:
+        train_seed(config, job.seed, job.run_dir, progress, method=job.method, protocol=protocol)
+        q.put(("done", job.seed, None))
+    except DqnRobotError as e:
+        q.put(("failed", job.seed, str(e)))
+    except KeyboardInterrupt:
+        q.put(("failed", job.seed, "interrupted"))
+    except BaseException as e:  # report anything, so the driver can name the seed
+        where = traceback.extract_tb(e.__traceback__)[-1]
+        why = f"{type(e).__name__}: {e} (at {Path(where.filename).name}:{where.lineno})"
+        q.put(("failed", job.seed, why))
+
+
+class _Bars:
+    """One rich progress bar per run (or nothing when progress is off)."""
+
+    def __init__(self, enabled: bool, jobs: list[_Job], config: Config) -> None:
+        self.enabled = enabled
+        self.tasks: dict[int, Any] = {}
+        if not enabled:
+            return
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeRemainingColumn,
+        )
+
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("test {task.fields[test]}/{task.fields[num_tests]}"),
+            TextColumn("last {task.fields[last]}"),
+            TextColumn("{task.fields[sps]} steps/s"),
+            TimeRemainingColumn(),
+            transient=False,
+        )
+        for job in jobs:
+            self.tasks[job.seed] = self.progress.add_task(
+                f"{job.method} seed {job.seed}",
+                total=config.total_steps,
+                test=0,
+                num_tests=config.num_tests,
+                last="-",
+                sps="-",
+                start=False,
+            )
+        self.progress.start()
+
+    def update(self, seed: int, d: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        task = self.tasks[seed]
+        self.progress.start_task(task)
+        last = d["last_reward"]
+        self.progress.update(
+            task,
+            completed=d["step"],
+            test=d["test"],
+            last="-" if last is None else f"{last:.0f}",
+            sps=f"{d['steps_per_s']:.0f}",
+        )
+
+    def stop(self) -> None:
+        if self.enabled:
+            self.progress.stop()
+
+
+def _prepare(config: Config, name: str, seeds: Sequence[int], out: Path, force: bool) -> list[_Job]:
+    """Decide per seed: skip (finished), move aside (--force), resume or start. Checks every seed
+    before changing anything, so a refusal leaves the results directory as it was."""
+    jobs, aside = [], []
+    for seed in seeds:
+        rdir = store.run_dir(out, name, seed)
+        store.check_unlocked(rdir)
+        if rdir.exists() and force:
+            aside.append(rdir)
+        elif store.is_done(rdir):
+            _say(
+                f"{name} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
+                f"--force trains it afresh"
+            )
+            continue
+        else:
+            why = store.config_mismatch(rdir, config.to_dict(), seed)
+            if why:
+                raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
+        jobs.append(_Job(name, seed, rdir))
+    for rdir in aside:
+        with store.RunLock(rdir):
+            _say(f"moved {rdir} aside to {store.move_aside(rdir)}")
+    return jobs
+
+
+def run_method(
+    method: str,
+    seeds: Sequence[int],
+    jobs: int | None = None,
+    out: Path = Path("results"),
+    overrides: Sequence[str] = (),
+    protocol: str | None = None,
+    force: bool = False,
+    backend: str = "process",
+    address: str | None = None,
+    progress: bool = True,
+) -> list[Path]:
+    """Train ``method`` for each seed into ``<out>/<method>/seed-<k>/``.
+
+    Args:
+        method: a method name under ``experiments/`` or a path to a method TOML.
+        seeds: the seeds to train (each >= 0).
+        jobs: runs at a time (default: ``min(len(seeds), os.cpu_count())``).
+        out: the results directory.
+        overrides: ``KEY=VALUE`` config overrides (``--set``).
+        protocol: a protocol overlay (``quick``) or None.
+        force: move existing run folders aside and train those seeds afresh.
+        backend: ``"process"`` (local processes) or ``"ray"``.
+        address: the Ray cluster address (backend ``"ray"`` only).
+        progress: draw a progress bar per run.
+
+    Returns:
+        The run folders trained (finished now), skipped ones excluded.
+
+    Raises:
+        DqnRobotError: bad input (before anything is written), or at the end when any seed failed
+            (each failure is reported with its method and seed as it happens; the others go on).
+    """
+    config = load_config(method, protocol, list(overrides))
+    name = method_name(method)
+    # A course file that does not close or whose starts are off the road fails here, before any
+    # folder is made, not later inside a worker.
+    from dqnrobot.world.track import load_track
+
+    load_track(config.track)
+    if backend not in ("process", "ray"):
+        raise DqnRobotError(f"backend must be 'process' or 'ray', got {backend!r}")
+    if address is not None and backend != "ray":
+        raise DqnRobotError("--address is only for --backend ray")
+    if backend == "ray":
+        try:
+            import ray  # noqa: F401 - only to fail here, before anything is written
+        except ImportError:
+            raise DqnRobotError("the ray backend needs ray: pip install 'dqnrobot[ray]'") from None
+    seeds = list(dict.fromkeys(seeds))
+    if not seeds:
+        raise DqnRobotError("no seeds to train")
+    if any(s < 0 for s in seeds):
+        raise DqnRobotError(f"seeds must be >= 0, got {seeds}")
+    if jobs is not None and jobs < 1:
+        raise DqnRobotError(f"jobs must be >= 1, got {jobs}")
+    todo = _prepare(config, name, seeds, Path(out), force)
+    if not todo:
+        return []
+    n_jobs = min(jobs or os.cpu_count() or 1, len(todo))
+    threads = threads_per_job(n_jobs)
+    if backend == "ray":
+        failed = _run_ray(config, todo, protocol, address, jobs, progress)
+    elif n_jobs == 1:
+        # One at a time: train here, so that killing this process kills the training with it.
+        failed = _run_here(config, todo, protocol, threads, progress)
+    else:
+        failed = _run_processes(config, todo, protocol, n_jobs, threads, progress)
+    if len(todo) == 1 and failed:
+        raise DqnRobotError(failed[todo[0].seed])  # one run: its own line says it all
+    if failed:
+        listed = ", ".join(f"{name} seed {s}" for s in sorted(failed))
+        raise DqnRobotError(f"{len(failed)} of {len(todo)} runs failed: {listed}")
+    return [j.run_dir for j in todo]
+
+
+def _run_here(
+    config: Config, todo: list[_Job], protocol: str | None, threads: int, progress: bool
+) -> dict[int, str]:
+    """Run the jobs one after another in this process; returns {seed: why} of the failed ones."""
+    import torch
+
+    from dqnrobot.experiment.loop import train_seed
+
+    torch.set_num_threads(threads)
+    failed: dict[int, str] = {}
+    bars = _Bars(progress, todo, config)
+    try:
+        for job in todo:
+            try:
+                train_seed(
+                    config,
+                    job.seed,
+                    job.run_dir,
+                    lambda d, s=job.seed: bars.update(s, d),
+                    method=job.method,
+                    protocol=protocol,
+                )
+            except DqnRobotError as e:
+                failed[job.seed] = str(e)
+                if len(todo) > 1:
+                    _say(f"{job.method} seed {job.seed} failed: {e}")
+                continue
+            if not progress:
+                _say(f"{job.method} seed {job.seed}: done")
+    finally:
+        bars.stop()
+    return failed
+
+
+def _run_processes(
+    config: Config,
+    todo: list[_Job],
+    protocol: str | None,
+    n_jobs: int,
+    threads: int,
+    progress: bool,
+) -> dict[int, str]:
+    """Run the jobs, ``n_jobs`` processes at a time; returns {seed: why} of the failed ones."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    pending = list(todo)
+    running: dict[int, Any] = {}
+    finished: dict[int, str | None] = {}
+    failed: dict[int, str] = {}
+    bars = _Bars(progress, todo, config)
+
+    def settle(seed: int, why: str | None) -> None:
+        finished[seed] = why
+        if why is not None:
+            failed[seed] = why
+            _say(f"{todo[0].method} seed {seed} failed: {why}")
+        elif not progress:
+            _say(f"{todo[0].method} seed {seed}: done")
+
+    try:
+        while pending or running:
+            while pending and len(running) < n_jobs:
+                job = pending.pop(0)
+                p = ctx.Process(
+                    target=_worker,
+                    args=(config, job, protocol, threads, q, os.getpid()),
+                    name=f"dqnrobot-{job.method}-seed-{job.seed}",
+                )
+                p.start()
+                running[job.seed] = p
+            try:
+                kind, seed, payload = q.get(timeout=0.5)
+            except queue_mod.Empty:
+                kind = None
+            if kind == "progress":
+                bars.update(seed, payload)
+            elif kind in ("done", "failed"):
+                settle(seed, payload if kind == "failed" else None)
+            for seed, p in list(running.items()):
+                if p.is_alive():
+                    continue
+                p.join()
+                if seed not in finished:
+                    # Its last message may still be on its way; give it a moment, then decide.
+                    deadline = time.monotonic() + 2.0
+                    while seed not in finished and time.monotonic() < deadline:
+                        try:
+                            k, s, pl = q.get(timeout=0.1)
+                        except queue_mod.Empty:
+                            continue
+                        if k == "progress":
+                            bars.update(s, pl)
+                        else:
+                            settle(s, pl if k == "failed" else None)
+                    if seed not in finished:
+                        settle(seed, f"its process died (exit code {p.exitcode})")
+                del running[seed]
+    except KeyboardInterrupt:
+        for p in running.values():
+            p.terminate()
+        for p in running.values():
+            p.join()
+        raise
+    finally:
+        bars.stop()
+    return failed
+
+
+# --- the ray backend -----------------------------------------------------------------------------
+#
+# Each (method, seed) is one Ray task that declares the CPUs its torch threads use. No disk is
+# shared: the driver sends the files of an unfinished run with the task (so it resumes from its
+# checkpoint), the task trains in a temporary folder on its node and sends the run's files back
+# after every test (checkpoint included) and at the end; the driver writes them into the results
+# directory, holding the run's lock. A driver killed mid-run therefore resumes, on the next
+# command, from the last checkpoint it received.
+
+#: Files a task sends back after each test; checkpoint.pt last, so a driver killed while writing
+#: them leaves CSVs at least as long as the checkpoint records (the resume cuts them back).
+_SYNC_ORDER = (
+    store.CONFIG_JSON,
+    store.EVALS_CSV,
+    store.TRAIN_CSV,
+    store.TRAJECTORIES_CSV,
+    store.CHECKPOINT_PT,
+)
+#: ... and at the end; DONE last of all.
+_FINAL_ORDER = (*_SYNC_ORDER, store.MODEL_PT, store.DONE)
+
+
+def _read_files(rdir: Path, names: Sequence[str]) -> dict[str, bytes]:
+    return {n: (rdir / n).read_bytes() for n in names if (rdir / n).is_file()}
+
+
+def _write_files(rdir: Path, files: dict[str, bytes], order: Sequence[str]) -> None:
+    rdir.mkdir(parents=True, exist_ok=True)
+    for name in order:
+        if name in files:
+            store.atomic_write_bytes(rdir / name, files[name])
+
+
+def _ray_task(
+    config: Config,
+    method: str,
+    seed: int,
+    protocol: str | None,
+    threads: int,
+    files: dict[str, bytes],
+    q: Any,
+) -> dict[str, Any]:
+    """One (method, seed) on a Ray worker: train in a temporary folder, return the run's files
+    (or ``{"error": why}`` for a DqnRobotError)."""
+    import tempfile
+
+    import ray
+    import torch
+
+    from dqnrobot.experiment.loop import train_seed
+
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory(prefix="dqnrobot-") as tmp:
+        rdir = Path(tmp) / method / f"seed-{seed}"
+        _write_files(rdir, files, _FINAL_ORDER)
+
+        def progress(d: dict[str, Any]) -> None:
+            if d["event"] == "test":
+                # Through the object store, not the queue actor: a checkpoint holds the replay
+                # memory (about 170 MB at the paper's size).
+                q.put(("files", seed, ray.put(_read_files(rdir, _SYNC_ORDER))))
+            q.put(("progress", seed, d))
+
+        try:
+            train_seed(config, seed, rdir, progress, method=method, protocol=protocol)
+        except DqnRobotError as e:
+            return {"error": str(e)}
+        return {"files": _read_files(rdir, _FINAL_ORDER)}
+
+
+def _run_ray(
+    config: Config,
+    todo: list[_Job],
+    protocol: str | None,
+    address: str | None,
+    jobs: int | None,
+    progress: bool,
+) -> dict[int, str]:
+    """Run the jobs as Ray tasks; returns {seed: why} of the failed ones."""
+    import ray
+    from ray.util.queue import Empty, Queue
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        # jobs at a time over the cluster's CPUs; by default every run at once.
+        threads = threads_per_job(min(jobs or len(todo), len(todo)), cpus=cpus)
+        q = Queue(actor_options={"num_cpus": 0})
+        task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
+        locks: list[store.RunLock] = []
+        failed: dict[int, str] = {}
+        bars = _Bars(progress, todo, config)
+        try:
+            for job in todo:
+                # The driver holds the lock: the results live here, whichever node trains.
+                locks.append(store.RunLock(job.run_dir))
+                locks[-1].acquire()
+            refs = {
+                task.remote(
+                    config,
+                    job.method,
+                    job.seed,
+                    protocol,
+                    threads,
+                    _read_files(job.run_dir, _FINAL_ORDER),
+                    q,
+                ): job
+                for job in todo
+            }
+
+            def drain() -> None:
+                while True:
+                    try:
+                        kind, seed, payload = q.get_nowait()
+                    except Empty:
+                        return
+                    job = next(j for j in todo if j.seed == seed)
+                    if kind == "files":
+                        try:
+                            files = ray.get(payload, timeout=60)
+                        except Exception:  # its task ended and took the object along:
+                            continue  # its final result brings the same files
+                        _write_files(job.run_dir, files, _SYNC_ORDER)
+                    else:
+                        bars.update(seed, payload)
+
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
+                drain()
+                for ref in ready:
+                    job = refs.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except Exception as e:  # a crashed task or a lost node
+                        result = {"error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                    if "error" in result:
+                        failed[job.seed] = result["error"]
+                        _say(f"{job.method} seed {job.seed} failed: {result['error']}")
+                        continue
+                    _write_files(job.run_dir, result["files"], _FINAL_ORDER)
+                    if not progress:
+                        _say(f"{job.method} seed {job.seed}: done")
+        finally:
+            bars.stop()
+            for lock in locks:
+                lock.release()
+        return failed
+    finally:
+        if started_here:
+            ray.shutdown()

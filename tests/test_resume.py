@@ -1,0 +1,277 @@
+"""Reliability: a killed run resumes to the same results; bad checkpoints, locks and config
+changes are refused with one clear line; the store's files are written atomically."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dqnrobot.cli import app
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
+
+# 4 tests: the first checkpoint comes at step 250, then 150 more steps to kill in.
+TINY = [
+    "warmup_steps=200",
+    "test_interval=50",
+    "num_tests=4",
+    "target_update_interval=50",
+    "replay_capacity=2000",
+    "test_max_steps=50",
+    "batch_size=8",
+    "train_max_steps=100",
+]
+SETS = [a for s in TINY for a in ("--set", s)]
+CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _cli(out: Path, *extra: str, method: str = "method-d") -> list[str]:
+    return [*CLI, "run", method, "--seed", "0", "--out", str(out), "--no-progress", *SETS, *extra]
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(autouse=True)
+def _one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("whole")
+    subprocess.run(_cli(out), check=True, env=_env(), capture_output=True, timeout=300)
+    return out / "method-d" / "seed-0"
+
+
+def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
+    tmp_path: Path, uninterrupted: Path
+) -> None:
+    rdir = tmp_path / "method-d" / "seed-0"
+    proc = subprocess.Popen(_cli(tmp_path), env=_env(), stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while not (rdir / "checkpoint.pt").is_file():
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    # Let it write rows past the checkpoint (which the resume must cut off), then kill it hard.
+    time.sleep(0.4)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (rdir / "DONE").exists()
+    ckpt = store.load_checkpoint(rdir / "checkpoint.pt")
+    assert 250 <= ckpt["step"] < 400
+
+    r = subprocess.run(_cli(tmp_path), env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert (rdir / "DONE").is_file()
+    for name in ("evals.csv", "train.csv", "trajectories.csv"):
+        assert _rows(rdir / name) == _rows(uninterrupted / name), name
+    assert len(_rows(rdir / "evals.csv")) == 4
+    a = torch.load(rdir / "model.pt", weights_only=True)
+    b = torch.load(uninterrupted / "model.pt", weights_only=True)
+    for part in ("online", "target", "best_target"):
+        for k in a[part]:
+            assert torch.equal(a[part][k], b[part][k]), (part, k)
+
+
+def test_a_finished_run_is_skipped_and_force_moves_it_aside(
+    tmp_path: Path, uninterrupted: Path
+) -> None:
+    out = tmp_path / "results"
+    (out / "method-d").mkdir(parents=True)
+    subprocess.run(["cp", "-r", str(uninterrupted), str(out / "method-d" / "seed-0")], check=True)
+    before = _digest(out)
+    r = CliRunner().invoke(
+        app, ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", *SETS]
+    )
+    assert r.exit_code == 0, r.stderr
+    assert "method-d seed 0: finished" in r.stderr and "skipped" in r.stderr
+    assert _digest(out) == before
+
+    r = CliRunner().invoke(
+        app,
+        ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", "--force", *SETS],
+    )
+    assert r.exit_code == 0, r.stderr
+    old = [p for p in (out / "method-d").iterdir() if p.name.startswith("seed-0.old-")]
+    assert len(old) == 1 and f"moved {out / 'method-d' / 'seed-0'} aside" in r.stderr
+    # The old run is kept byte for byte; the new one is the same seed, so the same results.
+    assert _digest(old[0]) == {
+        k[len("method-d/seed-0/") :]: v
+        for k, v in before.items()
+        if k.startswith("method-d/seed-0/")
+    }
+    assert _rows(out / "method-d" / "seed-0" / "evals.csv") == _rows(uninterrupted / "evals.csv")
+
+
+def _unfinished(out: Path, uninterrupted: Path) -> Path:
+    """A copy of the finished run without DONE: what a killed run leaves."""
+    rdir = out / "method-d" / "seed-0"
+    rdir.parent.mkdir(parents=True)
+    subprocess.run(["cp", "-r", str(uninterrupted), str(rdir)], check=True)
+    (rdir / "DONE").unlink()
+    return rdir
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
+def test_a_corrupt_checkpoint_is_an_error_naming_the_file(
+    tmp_path: Path, uninterrupted: Path, damage: str
+) -> None:
+    rdir = _unfinished(tmp_path, uninterrupted)
+    ckpt = rdir / "checkpoint.pt"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(
+        {"truncated": data[: len(data) // 2], "garbage": b"\x00junk" * 100, "empty": b""}[damage]
+    )
+    before = _digest(tmp_path)
+    r = CliRunner().invoke(
+        app, ["run", "method-d", "--seed", "0", "--out", str(tmp_path), "--no-progress", *SETS]
+    )
+    assert r.exit_code == 2
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: checkpoint ")
+    assert str(ckpt) in lines[0] and "corrupt" in lines[0]
+    assert _digest(tmp_path) == before  # never a silent fresh start
+
+
+def test_an_unfinished_run_of_another_config_is_refused(
+    tmp_path: Path, uninterrupted: Path
+) -> None:
+    _unfinished(tmp_path, uninterrupted)
+    before = _digest(tmp_path)
+    r = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "method-d",
+            "--seed",
+            "0",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+            *SETS,
+            "--set",
+            "epsilon=0.1",
+        ],
+    )
+    assert r.exit_code == 2
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ")
+    assert "another config: epsilon (0.2 -> 0.1)" in lines[0] and "--force" in lines[0]
+    assert _digest(tmp_path) == before
+
+
+def test_a_second_process_on_the_same_run_names_the_pid_holding_it(tmp_path: Path) -> None:
+    rdir = store.run_dir(tmp_path, "method-d", 0)
+    with store.RunLock(rdir):
+        r = subprocess.run(_cli(tmp_path), env=_env(), capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2
+        lines = r.stderr.splitlines()
+        assert len(lines) == 1, lines
+        assert lines[0].startswith("error: ") and f"pid {os.getpid()}" in lines[0]
+        assert not rdir.exists()
+    # Released (as the kernel does when a holder dies), the folder can be locked again.
+    with store.RunLock(rdir) as lock:
+        assert lock.path.read_text().strip() == str(os.getpid())
+    assert not lock.path.exists()  # a clean release leaves no lock file behind
+
+
+def test_a_lock_held_by_a_killed_process_does_not_block(tmp_path: Path) -> None:
+    rdir = store.run_dir(tmp_path, "method-d", 0)
+    code = (
+        "import sys, time; from dqnrobot.experiment.store import RunLock; "
+        f"RunLock({str(rdir)!r}).acquire(); print('locked', flush=True); time.sleep(60)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    with pytest.raises(DqnRobotError, match=f"pid {holder.pid}"):
+        store.RunLock(rdir).acquire()
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    with store.RunLock(rdir):
+        pass
+
+
+def test_resume_cuts_the_csvs_back_to_the_checkpoint_and_refuses_shorter_ones(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "log.csv"
+    log = store.CsvLog(path, ("a", "b"))
+    log.append([{"a": 1, "b": 0.1}, {"a": 2, "b": float("nan")}])
+    size = log.size()
+    log.append([{"a": 3, "b": True}])
+    log.close()
+    assert path.read_text() == "a,b\n1,0.1\n2,\n3,1\n"
+    store.truncate_to(path, size)
+    assert path.read_text() == "a,b\n1,0.1\n2,\n"
+    with pytest.raises(DqnRobotError, match="shorter"):
+        store.truncate_to(path, size + 1)
+
+
+def test_checkpoint_round_trip_is_weights_only_and_exact(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    rng.random(3)
+    random.seed(3)
+    state = {
+        "step": 5,
+        "obs": np.arange(3000, dtype=np.uint8).reshape(2, 30, 50),
+        "python": random.getstate(),
+        "numpy_legacy": np.random.get_state(),
+        "gen": rng.bit_generator.state,
+        "torch": torch.get_rng_state(),
+        "acc": (1.5, 3, np.float32(2.5)),
+        "none": None,
+    }
+    path = tmp_path / "checkpoint.pt"
+    store.save_checkpoint(path, state)
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temp file left
+    torch.load(path, weights_only=True)  # loadable without arbitrary unpickling
+    back = store.load_checkpoint(path)
+    assert back["obs"].dtype == np.uint8 and np.array_equal(back["obs"], state["obs"])
+    random.setstate(back["python"])
+    drawn = random.random()
+    random.seed(3)
+    assert drawn == random.random()
+    np.random.set_state(back["numpy_legacy"])
+    other = np.random.default_rng()
+    other.bit_generator.state = back["gen"]
+    assert other.random() == rng.random()
+    assert torch.equal(back["torch"], state["torch"])
+    assert back["acc"] == (1.5, 3, 2.5) and back["none"] is None
+
+
+def test_atomic_write_replaces_whole_files(tmp_path: Path) -> None:
+    path = tmp_path / "config.json"
+    store.atomic_write_json(path, {"b": 1, "a": [1, 2]})
+    assert path.read_text() == '{\n  "a": [\n    1,\n    2\n  ],\n  "b": 1\n}\n'
+    store.atomic_write_text(path, "x")
+    assert path.read_text() == "x"
+    assert [p.name for p in tmp_path.iterdir()] == ["config.json"]

@@ -1,0 +1,113 @@
+"""The runner over seeds: processes, a failing seed among good ones, threads, progress bars."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from dqnrobot.config import load_config
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
+from dqnrobot.experiment.runner import _Bars, _Job, run_method, threads_per_job
+
+TINY = [
+    "warmup_steps=200",
+    "test_interval=50",
+    "num_tests=2",
+    "target_update_interval=50",
+    "replay_capacity=2000",
+    "test_max_steps=50",
+    "batch_size=8",
+    "train_max_steps=100",
+]
+
+
+def _evals(rdir: Path) -> list[dict[str, str]]:
+    with open(rdir / "evals.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
+
+
+def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    config = load_config("method-b", None, TINY)
+    # Seed 2 is an unfinished run of this config whose checkpoint is broken: it must fail alone.
+    bad = store.run_dir(tmp_path, "method-b", 2)
+    bad.mkdir(parents=True)
+    store.atomic_write_json(
+        bad / "config.json", store.config_record(config.to_dict(), "method-b", 2, None)
+    )
+    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
+
+    with pytest.raises(DqnRobotError, match=r"^1 of 3 runs failed: method-b seed 2$"):
+        run_method("method-b", [0, 1, 2], jobs=2, out=tmp_path, overrides=TINY, progress=False)
+
+    err = capsys.readouterr().err
+    assert f"method-b seed 2 failed: checkpoint {bad / 'checkpoint.pt'} is corrupt" in err
+    assert "method-b seed 0: done" in err and "method-b seed 1: done" in err
+    for seed in (0, 1):
+        rdir = store.run_dir(tmp_path, "method-b", seed)
+        assert store.is_done(rdir)
+        assert [r["test"] for r in _evals(rdir)] == ["1", "2"]
+        assert not store.lock_path(rdir).exists()
+    assert _evals(store.run_dir(tmp_path, "method-b", 0)) != _evals(
+        store.run_dir(tmp_path, "method-b", 1)
+    )
+    assert not store.is_done(bad)
+    assert (bad / "checkpoint.pt").read_bytes() == b"not a checkpoint"
+
+    # Run again: the finished seeds are skipped with a line each, the broken one fails again.
+    with pytest.raises(DqnRobotError, match="checkpoint .* is corrupt"):
+        run_method("method-b", [0, 1, 2], jobs=2, out=tmp_path, overrides=TINY, progress=False)
+    err = capsys.readouterr().err
+    assert err.count(": finished (") == 2 and "method-b seed 1: finished" in err
+
+
+def test_threads_are_shared_out_between_jobs(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert [threads_per_job(j, cpus=16) for j in (1, 2, 3, 16, 32)] == [16, 8, 5, 1, 1]
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    assert [threads_per_job(j, cpus=16) for j in (1, 2, 8)] == [4, 4, 2]
+
+
+def test_a_progress_bar_per_run_shows_step_test_reward_and_speed(tmp_path: Path) -> None:
+    config = load_config("method-b", None, TINY)
+    jobs = [_Job("method-b", s, store.run_dir(tmp_path, "method-b", s)) for s in (0, 3)]
+    bars = _Bars(True, jobs, config)
+    try:
+        event = {"step": 260, "test": 1, "num_tests": 2, "last_reward": 470.0, "steps_per_s": 123.4}
+        bars.update(3, event)
+        tasks = {t.description: t for t in bars.progress.tasks}
+        assert set(tasks) == {"method-b seed 0", "method-b seed 3"}
+        t = tasks["method-b seed 3"]
+        assert (t.completed, t.total) == (260, config.total_steps)
+        assert t.fields == {"test": 1, "num_tests": 2, "last": "470", "sps": "123"}
+        assert tasks["method-b seed 0"].completed == 0
+    finally:
+        bars.stop()
+
+
+def test_unknown_backend_and_an_address_without_ray_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(DqnRobotError, match="backend must be"):
+        run_method("method-b", [0], out=tmp_path, overrides=TINY, backend="slurm")
+    with pytest.raises(DqnRobotError, match="only for --backend ray"):
+        run_method("method-b", [0], out=tmp_path, overrides=TINY, address="ray://x:1")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_ray_backend_gives_the_same_results_as_local_processes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each (method, seed) is a Ray task; its files come back to the driver and are written here."""
+    pytest.importorskip("ray")
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    run_method("method-d", [0], out=tmp_path / "local", overrides=TINY, progress=False)
+    run_method("method-d", [0], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False)
+    local, remote = (store.run_dir(tmp_path / k, "method-d", 0) for k in ("local", "ray"))
+    assert store.is_done(remote)
+    assert sorted(p.name for p in remote.iterdir()) == sorted(p.name for p in local.iterdir())
+    assert _evals(remote) == _evals(local)
+    assert not store.lock_path(remote).exists()
