@@ -11,7 +11,7 @@ install: $(STAMP)
 
 # Reinstalls only when the project's metadata changes; torch is pinned first so that
 # pip never resolves a CUDA build of several GB for the "torch" requirement.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
