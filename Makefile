@@ -35,7 +35,7 @@ RUN := $(BIN)/dqnrobot
 # The whole paper: 4 methods x 5 seeds at the paper's protocol, Experiment 2, figures, report.
 # Resumable: run it again after an interruption; finished runs are skipped.
 reproduce: install
-	for m in $(METHODS); do $(RUN) run $$m --seeds 5 --out results || exit 1; done
+	$(RUN) run $(METHODS) --seeds 5 --out results
 	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results || exit 1; done
 	$(RUN) evaluate method-d --track concave --results results
 	$(RUN) plot --results results
@@ -43,7 +43,7 @@ reproduce: install
 
 # The same pipeline on experiments/quick.toml (fewer, shorter tests), into results/quick/.
 reproduce-quick: install
-	for m in $(METHODS); do $(RUN) run $$m --seeds 5 --protocol quick --out results/quick || exit 1; done
+	$(RUN) run $(METHODS) --seeds 5 --protocol quick --out results/quick
 	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results/quick || exit 1; done
 	$(RUN) evaluate method-d --track concave --results results/quick
 	$(RUN) plot --results results/quick

@@ -43,7 +43,10 @@ def _clean_errors(fn):
 @app.command()
 @_clean_errors
 def run(
-    method: Annotated[str, typer.Argument(help="Method name under experiments/ or a TOML path.")],
+    methods: Annotated[
+        list[str],
+        typer.Argument(help="Method names under experiments/ or TOML paths (one pool for all)."),
+    ],
     seeds: Annotated[int, typer.Option(help="Train seeds 0..N-1.")] = 5,
     seed: Annotated[
         list[int] | None, typer.Option("--seed", help="Train only these seeds (repeatable).")
@@ -65,8 +68,8 @@ def run(
     address: Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
-    """Train one method for several seeds; finished runs are skipped, unfinished ones resume."""
-    from dqnrobot.experiment.runner import run_method
+    """Train methods for several seeds; finished runs are skipped, unfinished ones resume."""
+    from dqnrobot.experiment.runner import run_methods
 
     if seeds < 1:
         raise DqnRobotError(f"--seeds must be >= 1, got {seeds}")
@@ -77,8 +80,8 @@ def run(
     seed_list = sorted(set(seed)) if seed else list(range(seeds))
     if any(s < 0 for s in seed_list):
         raise DqnRobotError("--seed must be >= 0")
-    run_method(
-        method,
+    run_methods(
+        methods,
         seeds=seed_list,
         jobs=jobs,
         out=out,

@@ -1,10 +1,11 @@
 """The config layer: paper defaults, method chains, protocol overlays, --set, validation."""
 
+import tomllib
 from pathlib import Path
 
 import pytest
 
-from dqnrobot.config import Config, known_methods, load_config, parse_set
+from dqnrobot.config import Config, experiments_dir, known_methods, load_config, parse_set
 from dqnrobot.errors import DqnRobotError
 
 
@@ -32,8 +33,10 @@ def test_methods_switch_only_what_they_add():
 
 
 def test_protocol_overlay_and_set_apply_in_order():
+    quick = tomllib.loads((experiments_dir() / "quick.toml").read_text())
     c = load_config("method-d", "quick", ["num_tests=3", "camera=nobody", "gamma=0.5"])
-    assert c.warmup_steps == 2000 and c.num_tests == 3 and c.camera == "nobody"
+    assert c.warmup_steps == quick["warmup_steps"] != load_config("method-d").warmup_steps
+    assert c.num_tests == 3 and c.camera == "nobody"
     assert c.gamma == 0.5 and c.profit_sharing
     assert isinstance(load_config("method-d", None, ["learning_rate=1"]).learning_rate, float)
 

@@ -132,6 +132,36 @@ def test_a_finished_run_is_skipped_and_force_moves_it_aside(
     assert _rows(out / "method-d" / "seed-0" / "evals.csv") == _rows(uninterrupted / "evals.csv")
 
 
+def test_a_finished_run_of_another_config_is_not_taken_for_this_one(
+    tmp_path: Path, uninterrupted: Path
+) -> None:
+    """A finished quick run must not be skipped as if it were the paper's protocol."""
+    out = tmp_path / "results"
+    (out / "method-d").mkdir(parents=True)
+    subprocess.run(["cp", "-r", str(uninterrupted), str(out / "method-d" / "seed-0")], check=True)
+    before = _digest(out)
+    r = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "method-d",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+            "--no-progress",
+            *SETS,
+            "--set",
+            "num_tests=5",
+        ],
+    )
+    assert r.exit_code == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ")
+    assert "holds a finished run with another config: num_tests (4 -> 5)" in lines[0]
+    assert _digest(out) == before
+
+
 def _unfinished(out: Path, uninterrupted: Path) -> Path:
     """A copy of the finished run without DONE: what a killed run leaves."""
     rdir = out / "method-d" / "seed-0"

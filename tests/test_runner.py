@@ -10,7 +10,7 @@ import pytest
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
-from dqnrobot.experiment.runner import _Bars, _Job, run_method, threads_per_job
+from dqnrobot.experiment.runner import _Bars, _Job, run_method, run_methods, threads_per_job
 
 TINY = [
     "warmup_steps=200",
@@ -75,11 +75,11 @@ def test_threads_are_shared_out_between_jobs(monkeypatch: pytest.MonkeyPatch) ->
 
 def test_a_progress_bar_per_run_shows_step_test_reward_and_speed(tmp_path: Path) -> None:
     config = load_config("method-b", None, TINY)
-    jobs = [_Job("method-b", s, store.run_dir(tmp_path, "method-b", s)) for s in (0, 3)]
-    bars = _Bars(True, jobs, config)
+    jobs = [_Job("method-b", s, store.run_dir(tmp_path, "method-b", s), config) for s in (0, 3)]
+    bars = _Bars(True, jobs)
     try:
         event = {"step": 260, "test": 1, "num_tests": 2, "last_reward": 470.0, "steps_per_s": 123.4}
-        bars.update(3, event)
+        bars.update("method-b seed 3", event)
         tasks = {t.description: t for t in bars.progress.tasks}
         assert set(tasks) == {"method-b seed 0", "method-b seed 3"}
         t = tasks["method-b seed 3"]
@@ -104,10 +104,40 @@ def test_the_ray_backend_gives_the_same_results_as_local_processes(
     """Each (method, seed) is a Ray task; its files come back to the driver and are written here."""
     pytest.importorskip("ray")
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    run_method("method-d", [0], out=tmp_path / "local", overrides=TINY, progress=False)
-    run_method("method-d", [0], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False)
-    local, remote = (store.run_dir(tmp_path / k, "method-d", 0) for k in ("local", "ray"))
-    assert store.is_done(remote)
-    assert sorted(p.name for p in remote.iterdir()) == sorted(p.name for p in local.iterdir())
-    assert _evals(remote) == _evals(local)
-    assert not store.lock_path(remote).exists()
+    run_method("method-d", [0, 1], out=tmp_path / "local", overrides=TINY, progress=False)
+    run_method(
+        "method-d", [0, 1], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False
+    )
+    for seed in (0, 1):
+        local, remote = (store.run_dir(tmp_path / k, "method-d", seed) for k in ("local", "ray"))
+        assert store.is_done(remote)
+        assert sorted(p.name for p in remote.iterdir()) == sorted(p.name for p in local.iterdir())
+        assert _evals(remote) == _evals(local)
+        assert not store.lock_path(remote).exists()
+    assert _evals(store.run_dir(tmp_path / "ray", "method-d", 0)) != _evals(
+        store.run_dir(tmp_path / "ray", "method-d", 1)
+    )
+
+
+def test_several_methods_share_one_pool_and_are_checked_before_anything_is_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    # a bad second method: nothing of the first one is written either
+    with pytest.raises(DqnRobotError, match="unknown method 'method-z'"):
+        run_methods(["method-a", "method-z"], [0], out=tmp_path, overrides=TINY, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    trained = run_methods(
+        ["method-a", "method-c"], [0, 1], jobs=2, out=tmp_path, overrides=TINY, progress=False
+    )
+    assert sorted(str(p.relative_to(tmp_path)) for p in trained) == [
+        "method-a/seed-0",
+        "method-a/seed-1",
+        "method-c/seed-0",
+        "method-c/seed-1",
+    ]
+    for rdir in trained:
+        record = store.read_config_record(rdir)
+        assert record["config"]["camera"] == ("nobody" if "method-a" in str(rdir) else "body")
+        assert record["config"]["best_target_reuse"] == ("method-c" in str(rdir))
+        assert store.is_done(rdir)

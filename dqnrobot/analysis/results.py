@@ -10,9 +10,7 @@ missing file fails here with one clear :class:`DqnRobotError` line instead of a 
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,42 +19,14 @@ import pandas as pd
 
 from dqnrobot.errors import DqnRobotError
 
-EVALS_COLUMNS = (
-    "test",
-    "step",
-    "reward",
-    "steps",
-    "collided",
-    "reuse_fired",
-    "start_index",
-    "wall_time",
+# The layout's column names have one owner, the store that writes them.
+from dqnrobot.experiment.store import (
+    EVALS_COLUMNS,
+    TRAIN_COLUMNS,
+    TRAJECTORY_COLUMNS,
 )
-TRAIN_COLUMNS = (
-    "episode",
-    "step",
-    "steps",
-    "return",
-    "collisions",
-    "mean_loss",
-    "mean_max_q",
-    "wall_time",
-)
-TRAJECTORY_COLUMNS = (
-    "test",
-    "start_index",
-    "t",
-    "x",
-    "y",
-    "heading",
-    "action",
-    "reward",
-    "collided",
-    "min_sensor",
-    "q0",
-    "q1",
-    "q2",
-    "q3",
-)
+from dqnrobot.experiment.store import atomic_write_text as _store_write_text
+
 EVAL_COLUMNS = (
     "seed",
     "start_index",
@@ -289,15 +259,8 @@ def atomic_write_csv(df: pd.DataFrame, path: Path) -> Path:
 
 
 def atomic_write_text(text: str, path: Path) -> Path:
-    """Write ``text`` to ``path`` atomically: a temp file in the same folder, then os.replace."""
+    """Write ``text`` to ``path`` atomically (the store's temp file + fsync + os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    _store_write_text(path, text)
     return path

@@ -16,8 +16,7 @@ collision), so the figures read them like trajectories.csv.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,37 +33,10 @@ from dqnrobot.analysis.results import (
     find_runs,
 )
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment.rollout import Episode, StepHook, greedy_episode
 
 #: The rows of eval-<track>-trajectories.csv belong to no test run of the training.
 EVAL_TEST = -1
-#: Actions counted as turns (ARCHITECTURE.md: 1 turn right, 2 turn left).
-TURN_RIGHT, TURN_LEFT = 1, 2
-
-#: Called once per state of an episode with ``(obs, q, info, env)``: the video hooks in here.
-StepHook = Callable[[np.ndarray, np.ndarray, dict[str, Any], Any], None]
-
-
-@dataclass
-class Episode:
-    """One greedy episode.
-
-    Attributes:
-        reward: accumulated reward.
-        steps: actions taken.
-        collided: whether it ended on a wall.
-        far_share: share of steps that ended far from the wall (info["far"]).
-        left_turns: how often action 2 (turn left) was taken.
-        right_turns: how often action 1 (turn right) was taken.
-        rows: one dict per step with the trajectories.csv columns (without ``test``).
-    """
-
-    reward: float = 0.0
-    steps: int = 0
-    collided: bool = False
-    far_share: float = 0.0
-    left_turns: int = 0
-    right_turns: int = 0
-    rows: list[dict[str, Any]] = field(default_factory=list)
 
 
 def load_target_network(model_path: Path) -> torch.nn.Module:
@@ -114,55 +86,16 @@ def greedy_q(net: torch.nn.Module, obs: np.ndarray) -> np.ndarray:
 def run_episode(
     env: Any, net: torch.nn.Module, start_index: int, hook: StepHook | None = None
 ) -> Episode:
-    """Drive ``net`` greedily from test start ``start_index`` until a collision or the step cap.
+    """Drive ``net`` greedily from test start ``start_index`` until a collision or the step cap
+    (:func:`dqnrobot.experiment.rollout.greedy_episode`; the reset is seeded by the start index).
 
     Args:
         env: an env from ``make_env(track, camera, max_steps=...)``; its cap ends the episode.
         net: the Q-network; the action is ``argmax_a Q(s, a)`` (ties: the lowest action).
         start_index: index into the course's test start poses.
-        hook: called with ``(obs, q, info, env)`` for every state, the final one included
-            (its ``q`` is computed too, so a video can show it).
+        hook: called with ``(obs, q, info, env)`` for every state, the final one included.
     """
-    obs, info = env.reset(seed=start_index, options={"start": "test", "index": start_index})
-    ep = Episode()
-    far = 0
-    while True:
-        q = greedy_q(net, obs)
-        if hook is not None:
-            hook(obs, q, info, env)
-        action = int(np.argmax(q))
-        x, y, heading = info["pose"]
-        min_sensor = float(np.min(info["sensors"]))
-        obs, reward, terminated, truncated, info = env.step(action)
-        collided = bool(info["collided"])
-        ep.rows.append(
-            {
-                "start_index": start_index,
-                "t": ep.steps,
-                "x": float(x),
-                "y": float(y),
-                "heading": float(heading),
-                "action": action,
-                "reward": float(reward),
-                "collided": collided,
-                "min_sensor": min_sensor,
-                "q0": q[0],
-                "q1": q[1],
-                "q2": q[2],
-                "q3": q[3],
-            }
-        )
-        ep.reward += float(reward)
-        ep.steps += 1
-        far += bool(info["far"])
-        ep.left_turns += action == TURN_LEFT
-        ep.right_turns += action == TURN_RIGHT
-        if terminated or truncated:
-            ep.collided = collided
-            ep.far_share = far / ep.steps
-            if hook is not None:
-                hook(obs, greedy_q(net, obs), info, env)
-            return ep
+    return greedy_episode(env, lambda obs: greedy_q(net, obs), start_index, start_index, hook)
 
 
 def trained_runs(results: Path, method: str) -> list[Run]:
@@ -237,7 +170,9 @@ def _evaluate_run(
                     "right_turns": ep.right_turns,
                 }
             )
-            steps += [{"seed": run.seed, "test": EVAL_TEST, **row} for row in ep.rows]
+            steps += [
+                {"seed": run.seed, "test": EVAL_TEST, "start_index": i, **row} for row in ep.rows
+            ]
     finally:
         env.close()
     return summary, steps

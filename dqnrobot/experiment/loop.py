@@ -23,6 +23,7 @@ import torch
 
 from dqnrobot.config import Config
 from dqnrobot.experiment import store
+from dqnrobot.experiment.rollout import greedy_episode
 
 #: Progress callback: receives a dict with ``seed, step, total_steps, test, num_tests,
 #: last_reward, steps_per_s`` (and ``event``: "start", "step", "test" or "done").
@@ -55,35 +56,10 @@ def run_test(
         reading and Q_target values of the state where the action was chosen, then the action and
         its reward / collision).
     """
-    obs, info = env.reset(seed=reset_seed, options={"start": "test", "index": start_index})
-    total, steps, collided, rows = 0.0, 0, False, []
-    while True:
-        q = learner.q_values(obs, net="target")
-        action = int(np.argmax(q))
-        x, y, heading = info["pose"]
-        min_sensor = float(np.min(info["sensors"]))
-        obs, reward, terminated, truncated, info = env.step(action)
-        collided = bool(info["collided"])
-        rows.append(
-            {
-                "t": steps,
-                "x": float(x),
-                "y": float(y),
-                "heading": float(heading),
-                "action": action,
-                "reward": float(reward),
-                "collided": collided,
-                "min_sensor": min_sensor,
-                "q0": float(q[0]),
-                "q1": float(q[1]),
-                "q2": float(q[2]),
-                "q3": float(q[3]),
-            }
-        )
-        total += float(reward)
-        steps += 1
-        if terminated or truncated:
-            return total, steps, collided, rows
+    ep = greedy_episode(
+        env, lambda obs: learner.q_values(obs, net="target"), start_index, reset_seed
+    )
+    return ep.reward, ep.steps, ep.collided, ep.rows
 
 
 def train_seed(
@@ -124,11 +100,11 @@ def train_seed(
     lock = store.RunLock(run_dir)
     lock.acquire()
     try:
-        if store.is_done(run_dir):
-            return run_dir
         why = store.config_mismatch(run_dir, config.to_dict(), seed)
         if why:
             raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
+        if store.is_done(run_dir):
+            return run_dir
         # --- seeding and the pieces of the algorithm (built before any file is touched) ----------
         random.seed(seed)
         np.random.seed(seed)

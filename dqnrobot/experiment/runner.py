@@ -1,6 +1,7 @@
-"""Many seeds of one method: finished runs are skipped, unfinished ones resume, ``jobs`` train at a
-time, each in its own process (spawn), with a progress bar per run fed through a queue; or each
-as a Ray task (``backend="ray"``), its files sent back to the driver.
+"""Seeds x methods: finished runs are skipped, unfinished ones resume, ``jobs`` train at a time,
+each in its own process (spawn), with a progress bar per run fed through a queue; or each as a
+Ray task (``backend="ray"``), its files sent back to the driver. All runs of one command share
+one pool, so ``dqnrobot run method-a method-b --seeds 5`` keeps every core busy to the end.
 
 Everything that can be wrong with the request (the method, the overrides, a run folder of another
 config, a folder another process trains) is found before anything is written.
@@ -25,9 +26,17 @@ from dqnrobot.experiment import store
 
 @dataclass(frozen=True)
 class _Job:
+    """One (method, seed) run: its config, and where its files go."""
+
     method: str
     seed: int
     run_dir: Path
+    config: Config
+
+    @property
+    def key(self) -> str:
+        """How messages and reports name the run: ``method-d seed 3``."""
+        return f"{self.method} seed {self.seed}"
 
 
 def _say(line: str) -> None:
@@ -64,9 +73,7 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _worker(
-    config: Config, job: _Job, protocol: str | None, threads: int, q: Any, parent: int
-) -> None:
+def _worker(job: _Job, protocol: str | None, threads: int, q: Any, parent: int) -> None:
     """The body of one spawned process: train one seed, tell the driver how it went."""
     _die_with_parent(parent)
     import torch
@@ -75,27 +82,29 @@ def _worker(
     from dqnrobot.experiment.loop import train_seed
 
     def progress(d: dict[str, Any]) -> None:
-        q.put(("progress", job.seed, d))
+        q.put(("progress", job.key, d))
 
     try:
-        train_seed(config, job.seed, job.run_dir, progress, method=job.method, protocol=protocol)
-        q.put(("done", job.seed, None))
+        train_seed(
+            job.config, job.seed, job.run_dir, progress, method=job.method, protocol=protocol
+        )
+        q.put(("done", job.key, None))
     except DqnRobotError as e:
-        q.put(("failed", job.seed, str(e)))
+        q.put(("failed", job.key, str(e)))
     except KeyboardInterrupt:
-        q.put(("failed", job.seed, "interrupted"))
+        q.put(("failed", job.key, "interrupted"))
     except BaseException as e:  # report anything, so the driver can name the seed
         where = traceback.extract_tb(e.__traceback__)[-1]
         why = f"{type(e).__name__}: {e} (at {Path(where.filename).name}:{where.lineno})"
-        q.put(("failed", job.seed, why))
+        q.put(("failed", job.key, why))
 
 
 class _Bars:
     """One rich progress bar per run (or nothing when progress is off)."""
 
-    def __init__(self, enabled: bool, jobs: list[_Job], config: Config) -> None:
+    def __init__(self, enabled: bool, jobs: list[_Job]) -> None:
         self.enabled = enabled
-        self.tasks: dict[int, Any] = {}
+        self.tasks: dict[str, Any] = {}
         if not enabled:
             return
         from rich.progress import (
@@ -117,21 +126,21 @@ class _Bars:
             transient=False,
         )
         for job in jobs:
-            self.tasks[job.seed] = self.progress.add_task(
-                f"{job.method} seed {job.seed}",
-                total=config.total_steps,
+            self.tasks[job.key] = self.progress.add_task(
+                job.key,
+                total=job.config.total_steps,
                 test=0,
-                num_tests=config.num_tests,
+                num_tests=job.config.num_tests,
                 last="-",
                 sps="-",
                 start=False,
             )
         self.progress.start()
 
-    def update(self, seed: int, d: dict[str, Any]) -> None:
+    def update(self, key: str, d: dict[str, Any]) -> None:
         if not self.enabled:
             return
-        task = self.tasks[seed]
+        task = self.tasks[key]
         self.progress.start_task(task)
         last = d["last_reward"]
         self.progress.update(
@@ -147,30 +156,32 @@ class _Bars:
             self.progress.stop()
 
 
-def _prepare(config: Config, name: str, seeds: Sequence[int], out: Path, force: bool) -> list[_Job]:
-    """Decide per seed: skip (finished), move aside (--force), resume or start. Checks every seed
-    before changing anything, so a refusal leaves the results directory as it was."""
+def _prepare(
+    config: Config, name: str, seeds: Sequence[int], out: Path, force: bool
+) -> tuple[list[_Job], list[Path]]:
+    """Decide per seed: skip (finished), move aside (--force), resume or start. Changes nothing:
+    returns (the jobs to run, the folders to move aside first), so that every method and seed is
+    checked before the results directory is touched."""
     jobs, aside = [], []
     for seed in seeds:
         rdir = store.run_dir(out, name, seed)
         store.check_unlocked(rdir)
         if rdir.exists() and force:
             aside.append(rdir)
-        elif store.is_done(rdir):
-            _say(
-                f"{name} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
-                f"--force trains it afresh"
-            )
-            continue
         else:
+            # A finished run counts as done only for the config it ran: a quick run in the same
+            # folder must not stand in for the paper's protocol.
             why = store.config_mismatch(rdir, config.to_dict(), seed)
             if why:
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
-        jobs.append(_Job(name, seed, rdir))
-    for rdir in aside:
-        with store.RunLock(rdir):
-            _say(f"moved {rdir} aside to {store.move_aside(rdir)}")
-    return jobs
+            if store.is_done(rdir):
+                _say(
+                    f"{name} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
+                    f"--force trains it afresh"
+                )
+                continue
+        jobs.append(_Job(name, seed, rdir, config))
+    return jobs, aside
 
 
 def run_method(
@@ -185,14 +196,33 @@ def run_method(
     address: str | None = None,
     progress: bool = True,
 ) -> list[Path]:
-    """Train ``method`` for each seed into ``<out>/<method>/seed-<k>/``.
+    """Train ``method`` for each seed into ``<out>/<method>/seed-<k>/`` (:func:`run_methods` with
+    one method; the arguments are the same)."""
+    return run_methods(
+        [method], seeds, jobs, out, overrides, protocol, force, backend, address, progress
+    )
+
+
+def run_methods(
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    jobs: int | None = None,
+    out: Path = Path("results"),
+    overrides: Sequence[str] = (),
+    protocol: str | None = None,
+    force: bool = False,
+    backend: str = "process",
+    address: str | None = None,
+    progress: bool = True,
+) -> list[Path]:
+    """Train each method for each seed into ``<out>/<method>/seed-<k>/``, all runs in one pool.
 
     Args:
-        method: a method name under ``experiments/`` or a path to a method TOML.
+        methods: method names under ``experiments/`` or paths to method TOML files.
         seeds: the seeds to train (each >= 0).
-        jobs: runs at a time (default: ``min(len(seeds), os.cpu_count())``).
+        jobs: runs at a time (default: ``min(number of runs, os.cpu_count())``).
         out: the results directory.
-        overrides: ``KEY=VALUE`` config overrides (``--set``).
+        overrides: ``KEY=VALUE`` config overrides (``--set``), applied to every method.
         protocol: a protocol overlay (``quick``) or None.
         force: move existing run folders aside and train those seeds afresh.
         backend: ``"process"`` (local processes) or ``"ray"``.
@@ -203,16 +233,22 @@ def run_method(
         The run folders trained (finished now), skipped ones excluded.
 
     Raises:
-        DqnRobotError: bad input (before anything is written), or at the end when any seed failed
+        DqnRobotError: bad input (before anything is written), or at the end when any run failed
             (each failure is reported with its method and seed as it happens; the others go on).
     """
-    config = load_config(method, protocol, list(overrides))
-    name = method_name(method)
-    # A course file that does not close or whose starts are off the road fails here, before any
-    # folder is made, not later inside a worker.
     from dqnrobot.world.track import load_track
 
-    load_track(config.track)
+    methods = list(dict.fromkeys(methods))
+    if not methods:
+        raise DqnRobotError("no method to train")
+    names = [method_name(m) for m in methods]
+    if len(set(names)) < len(names):
+        raise DqnRobotError(f"two methods would share a results folder: {', '.join(methods)}")
+    configs = [load_config(m, protocol, list(overrides)) for m in methods]
+    for config in configs:
+        # A course file that does not close or whose starts are off the road fails here, before
+        # any folder is made, not later inside a worker.
+        load_track(config.track)
     if backend not in ("process", "ray"):
         raise DqnRobotError(f"backend must be 'process' or 'ray', got {backend!r}")
     if address is not None and backend != "ray":
@@ -229,86 +265,92 @@ def run_method(
         raise DqnRobotError(f"seeds must be >= 0, got {seeds}")
     if jobs is not None and jobs < 1:
         raise DqnRobotError(f"jobs must be >= 1, got {jobs}")
-    todo = _prepare(config, name, seeds, Path(out), force)
+    todo, aside = [], []
+    for config, name in zip(configs, names, strict=True):
+        more, more_aside = _prepare(config, name, seeds, Path(out), force)
+        todo += more
+        aside += more_aside
+    for rdir in aside:
+        with store.RunLock(rdir):
+            _say(f"moved {rdir} aside to {store.move_aside(rdir)}")
     if not todo:
         return []
     n_jobs = min(jobs or os.cpu_count() or 1, len(todo))
     threads = threads_per_job(n_jobs)
     if backend == "ray":
-        failed = _run_ray(config, todo, protocol, address, jobs, progress)
+        failed = _run_ray(todo, protocol, address, jobs, progress)
     elif n_jobs == 1:
         # One at a time: train here, so that killing this process kills the training with it.
-        failed = _run_here(config, todo, protocol, threads, progress)
+        failed = _run_here(todo, protocol, threads, progress)
     else:
-        failed = _run_processes(config, todo, protocol, n_jobs, threads, progress)
+        failed = _run_processes(todo, protocol, n_jobs, threads, progress)
     if len(todo) == 1 and failed:
-        raise DqnRobotError(failed[todo[0].seed])  # one run: its own line says it all
+        raise DqnRobotError(failed[todo[0].key])  # one run: its own line says it all
     if failed:
-        listed = ", ".join(f"{name} seed {s}" for s in sorted(failed))
+        listed = ", ".join(sorted(failed))
         raise DqnRobotError(f"{len(failed)} of {len(todo)} runs failed: {listed}")
     return [j.run_dir for j in todo]
 
 
 def _run_here(
-    config: Config, todo: list[_Job], protocol: str | None, threads: int, progress: bool
-) -> dict[int, str]:
-    """Run the jobs one after another in this process; returns {seed: why} of the failed ones."""
+    todo: list[_Job], protocol: str | None, threads: int, progress: bool
+) -> dict[str, str]:
+    """Run the jobs one after another in this process; returns {run key: why} of the failed."""
     import torch
 
     from dqnrobot.experiment.loop import train_seed
 
     torch.set_num_threads(threads)
-    failed: dict[int, str] = {}
-    bars = _Bars(progress, todo, config)
+    failed: dict[str, str] = {}
+    bars = _Bars(progress, todo)
     try:
         for job in todo:
             try:
                 train_seed(
-                    config,
+                    job.config,
                     job.seed,
                     job.run_dir,
-                    lambda d, s=job.seed: bars.update(s, d),
+                    lambda d, k=job.key: bars.update(k, d),
                     method=job.method,
                     protocol=protocol,
                 )
             except DqnRobotError as e:
-                failed[job.seed] = str(e)
+                failed[job.key] = str(e)
                 if len(todo) > 1:
-                    _say(f"{job.method} seed {job.seed} failed: {e}")
+                    _say(f"{job.key} failed: {e}")
                 continue
             if not progress:
-                _say(f"{job.method} seed {job.seed}: done")
+                _say(f"{job.key}: done")
     finally:
         bars.stop()
     return failed
 
 
 def _run_processes(
-    config: Config,
     todo: list[_Job],
     protocol: str | None,
     n_jobs: int,
     threads: int,
     progress: bool,
-) -> dict[int, str]:
-    """Run the jobs, ``n_jobs`` processes at a time; returns {seed: why} of the failed ones."""
+) -> dict[str, str]:
+    """Run the jobs, ``n_jobs`` processes at a time; returns {run key: why} of the failed ones."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     pending = list(todo)
-    running: dict[int, Any] = {}
-    finished: dict[int, str | None] = {}
-    failed: dict[int, str] = {}
-    bars = _Bars(progress, todo, config)
+    running: dict[str, Any] = {}
+    finished: dict[str, str | None] = {}
+    failed: dict[str, str] = {}
+    bars = _Bars(progress, todo)
 
-    def settle(seed: int, why: str | None) -> None:
-        finished[seed] = why
+    def settle(key: str, why: str | None) -> None:
+        finished[key] = why
         if why is not None:
-            failed[seed] = why
-            _say(f"{todo[0].method} seed {seed} failed: {why}")
+            failed[key] = why
+            _say(f"{key} failed: {why}")
         elif not progress:
-            _say(f"{todo[0].method} seed {seed}: done")
+            _say(f"{key}: done")
 
     try:
         while pending or running:
@@ -316,27 +358,27 @@ def _run_processes(
                 job = pending.pop(0)
                 p = ctx.Process(
                     target=_worker,
-                    args=(config, job, protocol, threads, q, os.getpid()),
+                    args=(job, protocol, threads, q, os.getpid()),
                     name=f"dqnrobot-{job.method}-seed-{job.seed}",
                 )
                 p.start()
-                running[job.seed] = p
+                running[job.key] = p
             try:
-                kind, seed, payload = q.get(timeout=0.5)
+                kind, key, payload = q.get(timeout=0.5)
             except queue_mod.Empty:
                 kind = None
             if kind == "progress":
-                bars.update(seed, payload)
+                bars.update(key, payload)
             elif kind in ("done", "failed"):
-                settle(seed, payload if kind == "failed" else None)
-            for seed, p in list(running.items()):
+                settle(key, payload if kind == "failed" else None)
+            for key, p in list(running.items()):
                 if p.is_alive():
                     continue
                 p.join()
-                if seed not in finished:
+                if key not in finished:
                     # Its last message may still be on its way; give it a moment, then decide.
                     deadline = time.monotonic() + 2.0
-                    while seed not in finished and time.monotonic() < deadline:
+                    while key not in finished and time.monotonic() < deadline:
                         try:
                             k, s, pl = q.get(timeout=0.1)
                         except queue_mod.Empty:
@@ -345,9 +387,9 @@ def _run_processes(
                             bars.update(s, pl)
                         else:
                             settle(s, pl if k == "failed" else None)
-                    if seed not in finished:
-                        settle(seed, f"its process died (exit code {p.exitcode})")
-                del running[seed]
+                    if key not in finished:
+                        settle(key, f"its process died (exit code {p.exitcode})")
+                del running[key]
     except KeyboardInterrupt:
         for p in running.values():
             p.terminate()
@@ -393,13 +435,7 @@ def _write_files(rdir: Path, files: dict[str, bytes], order: Sequence[str]) -> N
 
 
 def _ray_task(
-    config: Config,
-    method: str,
-    seed: int,
-    protocol: str | None,
-    threads: int,
-    files: dict[str, bytes],
-    q: Any,
+    job: _Job, protocol: str | None, threads: int, files: dict[str, bytes], q: Any
 ) -> dict[str, Any]:
     """One (method, seed) on a Ray worker: train in a temporary folder, return the run's files
     (or ``{"error": why}`` for a DqnRobotError)."""
@@ -412,32 +448,31 @@ def _ray_task(
 
     torch.set_num_threads(threads)
     with tempfile.TemporaryDirectory(prefix="dqnrobot-") as tmp:
-        rdir = Path(tmp) / method / f"seed-{seed}"
+        rdir = Path(tmp) / job.method / f"seed-{job.seed}"
         _write_files(rdir, files, _FINAL_ORDER)
 
         def progress(d: dict[str, Any]) -> None:
             if d["event"] == "test":
                 # Through the object store, not the queue actor: a checkpoint holds the replay
                 # memory (about 170 MB at the paper's size).
-                q.put(("files", seed, ray.put(_read_files(rdir, _SYNC_ORDER))))
-            q.put(("progress", seed, d))
+                q.put(("files", job.key, ray.put(_read_files(rdir, _SYNC_ORDER))))
+            q.put(("progress", job.key, d))
 
         try:
-            train_seed(config, seed, rdir, progress, method=method, protocol=protocol)
+            train_seed(job.config, job.seed, rdir, progress, method=job.method, protocol=protocol)
         except DqnRobotError as e:
             return {"error": str(e)}
         return {"files": _read_files(rdir, _FINAL_ORDER)}
 
 
 def _run_ray(
-    config: Config,
     todo: list[_Job],
     protocol: str | None,
     address: str | None,
     jobs: int | None,
     progress: bool,
-) -> dict[int, str]:
-    """Run the jobs as Ray tasks; returns {seed: why} of the failed ones."""
+) -> dict[str, str]:
+    """Run the jobs as Ray tasks; returns {run key: why} of the failed ones."""
     import ray
     from ray.util.queue import Empty, Queue
 
@@ -451,33 +486,27 @@ def _run_ray(
         q = Queue(actor_options={"num_cpus": 0})
         task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
         locks: list[store.RunLock] = []
-        failed: dict[int, str] = {}
-        bars = _Bars(progress, todo, config)
+        failed: dict[str, str] = {}
+        bars = _Bars(progress, todo)
         try:
             for job in todo:
                 # The driver holds the lock: the results live here, whichever node trains.
                 locks.append(store.RunLock(job.run_dir))
                 locks[-1].acquire()
             refs = {
-                task.remote(
-                    config,
-                    job.method,
-                    job.seed,
-                    protocol,
-                    threads,
-                    _read_files(job.run_dir, _FINAL_ORDER),
-                    q,
-                ): job
+                task.remote(job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q): job
                 for job in todo
             }
+
+            by_key = {job.key: job for job in todo}
 
             def drain() -> None:
                 while True:
                     try:
-                        kind, seed, payload = q.get_nowait()
+                        kind, key, payload = q.get_nowait()
                     except Empty:
                         return
-                    job = next(j for j in todo if j.seed == seed)
+                    job = by_key[key]
                     if kind == "files":
                         try:
                             files = ray.get(payload, timeout=60)
@@ -485,7 +514,7 @@ def _run_ray(
                             continue  # its final result brings the same files
                         _write_files(job.run_dir, files, _SYNC_ORDER)
                     else:
-                        bars.update(seed, payload)
+                        bars.update(key, payload)
 
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
@@ -497,12 +526,12 @@ def _run_ray(
                     except Exception as e:  # a crashed task or a lost node
                         result = {"error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
                     if "error" in result:
-                        failed[job.seed] = result["error"]
-                        _say(f"{job.method} seed {job.seed} failed: {result['error']}")
+                        failed[job.key] = result["error"]
+                        _say(f"{job.key} failed: {result['error']}")
                         continue
                     _write_files(job.run_dir, result["files"], _FINAL_ORDER)
                     if not progress:
-                        _say(f"{job.method} seed {job.seed}: done")
+                        _say(f"{job.key}: done")
         finally:
             bars.stop()
             for lock in locks:

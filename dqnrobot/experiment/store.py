@@ -413,9 +413,10 @@ def read_config_record(rdir: Path) -> dict[str, Any] | None:
 
 
 def config_mismatch(rdir: Path, config: dict[str, Any], seed: int) -> str | None:
-    """Why the unfinished run in ``rdir`` cannot continue with ``config``, or None when it can.
+    """Why the run in ``rdir`` does not belong to ``config``, or None when it does.
 
-    Resuming with other settings would mix two configs in one run's curves.
+    Resuming with other settings would mix two configs in one run's curves, and a finished run
+    of another config must not be skipped as if it were this one.
     """
     record = read_config_record(rdir)
     if record is None:
@@ -428,7 +429,8 @@ def config_mismatch(rdir: Path, config: dict[str, Any], seed: int) -> str | None
         return None
     shown = ", ".join(f"{k} ({old.get(k)!r} -> {config.get(k)!r})" for k in diff[:3])
     more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
-    return f"{rdir} holds an unfinished run with another config: {shown}{more}"
+    state = "a finished" if is_done(rdir) else "an unfinished"
+    return f"{rdir} holds {state} run with another config: {shown}{more}"
 
 
 def move_aside(rdir: Path) -> Path:
