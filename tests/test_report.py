@@ -342,6 +342,26 @@ def test_clear_wins_are_supported(tmp_path: Path) -> None:
     assert "| **best_target_reuse** | False | False | True | True |" in text
 
 
+def test_c5_uses_the_evaluation_from_every_start_when_all_four_methods_have_it(
+    tmp_path: Path,
+) -> None:
+    """With eval-figure8.csv of (a)-(d), C5 counts the final network's 24 episodes per seed (here
+    (a)/(b) hit the wall from every start, (c)/(d) from none), not the few final tests."""
+    build_bad(tmp_path)  # its training tests say the opposite: (c)/(d) crash at the end
+    seeds = list(range(5))
+    for method, hit in (("method-a", True), ("method-b", True), ("method-c", False)):
+        write_eval(tmp_path, method, "figure8", seeds, lambda s, i, h=hit: h, lambda s, i: (3, 3))
+    c5 = next(c for c in evaluate_claims(tmp_path) if c.key == "C5")
+    assert c5.verdict == "not supported"  # method-d has no eval yet: the final tests decide
+    assert "final tests" in c5.statistic
+    write_eval(tmp_path, "method-d", "figure8", seeds, lambda s, i: False, lambda s, i: (3, 3))
+    c5 = next(c for c in evaluate_claims(tmp_path) if c.key == "C5")
+    assert "every test start of the figure8" in c5.statistic
+    assert c5.estimate == pytest.approx(1.0)  # all of (a)+(b) collide, none of (c)+(d)
+    assert c5.seeds == "10 vs 10"
+    assert c5.verdict == "supported"
+
+
 def test_clear_losses_are_not_supported(tmp_path: Path) -> None:
     text = write_report(build_bad(tmp_path)).read_text()
     assert verdicts(text) == {f"C{i}": stats.NOT_SUPPORTED for i in range(1, 8)}

@@ -216,19 +216,58 @@ def claim_c4(evals: pd.DataFrame, runs: list[Run]) -> Claim:
     return claim
 
 
-def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame) -> Claim:
+#: C5 prefers `dqnrobot evaluate <method> --track figure8`: every test start, final network.
+TRAINING_COURSE = "figure8"
+
+
+def _c5_source(
+    results: Path, evals: pd.DataFrame, window: tuple[int, int]
+) -> tuple[str, Callable[[str, str], np.ndarray], pd.DataFrame]:
+    """(what the episodes are, per-seed values of a column, their per-step rows) for C5.
+
+    The greedy evaluation of the final target network from all 24 test starts of the 8 (when
+    every one of (a)–(d) has it) measures "after learning" with 24 episodes per seed; otherwise
+    the training's last test runs (one random start each) stand in.
+    """
+    evs = {m: load_eval(results, m, TRAINING_COURSE) for m in (A, B, C, D)}
+    if all(ev is not None and not ev.empty for ev in evs.values()):
+
+        def from_eval(method: str, column: str) -> np.ndarray:
+            ev = evs[method]
+            return ev.groupby("seed")[column].mean().to_numpy(dtype=float)
+
+        steps = [
+            t.assign(method=m)
+            for m in (A, B, C, D)
+            if (t := load_eval_trajectories(results, m, TRAINING_COURSE)) is not None
+        ]
+        rows = pd.concat(steps) if steps else pd.DataFrame()
+        what = (
+            "greedy episodes of the final network from every test start "
+            f"of the {TRAINING_COURSE} course"
+        )
+        return what, from_eval, rows
+
+    def from_tests(method: str, column: str) -> np.ndarray:
+        return per_seed(evals, method, column, window=window)
+
+    return f"the final tests ({window[0]}–{window[1]})", from_tests, pd.DataFrame()
+
+
+def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame, results: Path) -> Claim:
     """C5: after learning (a)/(b) collide soon, (c)/(d) keep away from the walls."""
     n = _num_tests(runs, (A, B, C, D))
     w = final_window(n)
     steps_cap = _test_max_steps(runs, (A, B, C, D))
+    what, values, rows = _c5_source(results, evals, w)
     claim = Claim(
         "C5",
         "after learning (a)/(b) hit the wall soon; (c)/(d) keep away from the walls",
-        f"share of the final tests ({w[0]}–{w[1]}) ending in a collision, (a)+(b) − (c)+(d)",
+        f"share of {what} ending in a collision, (a)+(b) − (c)+(d)",
     )
 
     def pooled(methods: tuple[str, ...], column: str) -> np.ndarray:
-        return np.concatenate([per_seed(evals, m, column, window=w) for m in methods])
+        return np.concatenate([values(m, column) for m in methods])
 
     share = _superiority(
         claim, pooled((A, B), "collided"), pooled((C, D), "collided"), SHARE_MARGIN
@@ -236,20 +275,21 @@ def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame) -> Claim:
     steps_c = stats.compare(pooled((C, D), "steps"), pooled((A, B), "steps"))
     steps_v = stats.superiority_verdict(steps_c, SHARE_MARGIN * steps_cap)
     share.details.append(
-        f"steps survived in the final tests, (c)+(d) − (a)+(b): {_fmt(steps_c.estimate)} "
+        f"steps survived, (c)+(d) − (a)+(b): {_fmt(steps_c.estimate)} "
         f"(95 % CI {_ci(steps_c.ci)}, P = {_fmt(steps_c.p_improvement, 2)}, margin "
         f"{_fmt(SHARE_MARGIN * steps_cap, 0)} steps) -> {steps_v}"
     )
-    if not traj.empty:
-        # Keeping away from the walls, seen by the sensors: the mean minimum reading per run.
+    if rows.empty and not traj.empty:
         tt = traj.merge(
             evals[["method", "seed", "test", "test_number"]], on=["method", "seed", "test"]
         )
-        tt = tt[(tt["test_number"] >= w[0]) & (tt["test_number"] <= w[1])]
+        rows = tt[(tt["test_number"] >= w[0]) & (tt["test_number"] <= w[1])]
+    if not rows.empty:
+        # Keeping away from the walls, seen by the sensors: the mean minimum reading.
         for group in ((A, B), (C, D)):
-            g = tt[tt["method"].isin(group)]
+            g = rows[rows["method"].isin(group)]
             share.details.append(
-                f"mean minimum sensor reading in the final tests, {' + '.join(group)}: "
+                f"mean minimum sensor reading, {' + '.join(group)}: "
                 f"{_fmt(g['min_sensor'].mean() if len(g) else np.nan, 3)} m"
             )
     share.verdict = stats.combine([share.verdict, steps_v])
@@ -257,7 +297,7 @@ def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame) -> Claim:
         "; and the same rule for steps survived ((c)+(d) − (a)+(b)); both must hold; "
         f"inconclusive if any of the four methods has fewer than {stats.MIN_SEEDS} seeds"
     )
-    few = [m for m in (A, B, C, D) if len(per_seed(evals, m, window=w)) < stats.MIN_SEEDS]
+    few = [m for m in (A, B, C, D) if len(values(m, "steps")) < stats.MIN_SEEDS]
     if few:
         # Pooling (a)+(b) must not hide that one of them was run with a single seed.
         share.verdict = stats.INCONCLUSIVE
@@ -394,7 +434,7 @@ def evaluate_claims(results: Path) -> list[Claim]:
         lambda: claim_c2(evals, runs),
         lambda: claim_c3(evals, runs),
         lambda: claim_c4(evals, runs),
-        lambda: claim_c5(evals, runs, traj),
+        lambda: claim_c5(evals, runs, traj, results),
         lambda: claim_c6(results, runs),
         lambda: claim_c7(results, runs, evals),
     ]
