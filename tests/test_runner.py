@@ -10,7 +10,7 @@ import pytest
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
-from dqnrobot.experiment.runner import _Bars, _Job, run_method, run_methods, threads_per_job
+from dqnrobot.experiment.runner import _Bars, _Job, run_methods, threads_per_job
 
 TINY = [
     "warmup_steps=200",
@@ -43,7 +43,7 @@ def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
     (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
 
     with pytest.raises(DqnRobotError, match=r"^1 of 3 runs failed: method-b seed 2$"):
-        run_method("method-b", [0, 1, 2], jobs=2, out=tmp_path, overrides=TINY, progress=False)
+        run_methods(["method-b"], [0, 1, 2], jobs=2, out=tmp_path, overrides=TINY, progress=False)
 
     err = capsys.readouterr().err
     assert f"method-b seed 2 failed: checkpoint {bad / 'checkpoint.pt'} is corrupt" in err
@@ -61,7 +61,7 @@ def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
 
     # Run again: the finished seeds are skipped with a line each, the broken one fails again.
     with pytest.raises(DqnRobotError, match="checkpoint .* is corrupt"):
-        run_method("method-b", [0, 1, 2], jobs=2, out=tmp_path, overrides=TINY, progress=False)
+        run_methods(["method-b"], [0, 1, 2], jobs=2, out=tmp_path, overrides=TINY, progress=False)
     err = capsys.readouterr().err
     assert err.count(": finished (") == 2 and "method-b seed 1: finished" in err
 
@@ -92,9 +92,9 @@ def test_a_progress_bar_per_run_shows_step_test_reward_and_speed(tmp_path: Path)
 
 def test_unknown_backend_and_an_address_without_ray_are_refused(tmp_path: Path) -> None:
     with pytest.raises(DqnRobotError, match="backend must be"):
-        run_method("method-b", [0], out=tmp_path, overrides=TINY, backend="slurm")
+        run_methods(["method-b"], [0], out=tmp_path, overrides=TINY, backend="slurm")
     with pytest.raises(DqnRobotError, match="only for --backend ray"):
-        run_method("method-b", [0], out=tmp_path, overrides=TINY, address="ray://x:1")
+        run_methods(["method-b"], [0], out=tmp_path, overrides=TINY, address="ray://x:1")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -104,9 +104,9 @@ def test_the_ray_backend_gives_the_same_results_as_local_processes(
     """Each (method, seed) is a Ray task; its files come back to the driver and are written here."""
     pytest.importorskip("ray")
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    run_method("method-d", [0, 1], out=tmp_path / "local", overrides=TINY, progress=False)
-    run_method(
-        "method-d", [0, 1], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False
+    run_methods(["method-d"], [0, 1], out=tmp_path / "local", overrides=TINY, progress=False)
+    run_methods(
+        ["method-d"], [0, 1], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False
     )
     for seed in (0, 1):
         local, remote = (store.run_dir(tmp_path / k, "method-d", seed) for k in ("local", "ray"))

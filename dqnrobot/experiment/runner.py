@@ -184,25 +184,6 @@ def _prepare(
     return jobs, aside
 
 
-def run_method(
-    method: str,
-    seeds: Sequence[int],
-    jobs: int | None = None,
-    out: Path = Path("results"),
-    overrides: Sequence[str] = (),
-    protocol: str | None = None,
-    force: bool = False,
-    backend: str = "process",
-    address: str | None = None,
-    progress: bool = True,
-) -> list[Path]:
-    """Train ``method`` for each seed into ``<out>/<method>/seed-<k>/`` (:func:`run_methods` with
-    one method; the arguments are the same)."""
-    return run_methods(
-        [method], seeds, jobs, out, overrides, protocol, force, backend, address, progress
-    )
-
-
 def run_methods(
     methods: Sequence[str],
     seeds: Sequence[int],
