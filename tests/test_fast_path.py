@@ -26,14 +26,6 @@ Q_REL_TO_LEARNED = 0.05
 ARGMAX_AGREE = 0.9
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def paper() -> Config:
     return load_config(str(experiments_dir() / "paper.toml"))

@@ -12,15 +12,6 @@ from dqnrobot.config import Config, experiments_dir, load_config
 from dqnrobot.errors import DqnRobotError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Two cores shared by several processes: torch's second thread only adds contention here.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def paper() -> Config:
     return load_config(str(experiments_dir() / "paper.toml"))

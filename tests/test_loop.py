@@ -34,16 +34,8 @@ def rows(path: Path, drop: tuple[str, ...] = ("wall_time",)) -> list[dict[str, s
         return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
-    # The runner caps torch threads by OMP_NUM_THREADS: one thread is the fastest on a shared box.
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-
-
 @pytest.fixture(scope="module")
 def method_b_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
-    torch.set_num_threads(1)
     config = load_config("method-b", None, TINY)
     rdir = tmp_path_factory.mktemp("results") / "method-b" / "seed-0"
     events: list[dict] = []

@@ -44,10 +44,8 @@ def _header(path: Path) -> tuple[str, ...]:
     ],
 )
 def test_every_method_runs_and_writes_the_layout(
-    method: str, switches: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    method: str, switches: dict, tmp_path: Path
 ) -> None:
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
     args = ["run", method, "--seed", "0", "--out", str(tmp_path), "--no-progress"]
     for item in TINY:
         args += ["--set", item]

@@ -58,11 +58,6 @@ def _digest(root: Path) -> dict[str, str]:
     }
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("whole")
@@ -106,8 +101,7 @@ def test_a_finished_run_is_skipped_and_force_moves_it_aside(
     tmp_path: Path, uninterrupted: Path
 ) -> None:
     out = tmp_path / "results"
-    (out / "method-d").mkdir(parents=True)
-    subprocess.run(["cp", "-r", str(uninterrupted), str(out / "method-d" / "seed-0")], check=True)
+    _finished(out, uninterrupted)
     before = _digest(out)
     r = CliRunner().invoke(
         app, ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", *SETS]
@@ -137,8 +131,7 @@ def test_a_finished_run_of_another_config_is_not_taken_for_this_one(
 ) -> None:
     """A finished quick run must not be skipped as if it were the paper's protocol."""
     out = tmp_path / "results"
-    (out / "method-d").mkdir(parents=True)
-    subprocess.run(["cp", "-r", str(uninterrupted), str(out / "method-d" / "seed-0")], check=True)
+    _finished(out, uninterrupted)
     before = _digest(out)
     r = CliRunner().invoke(
         app,
@@ -162,11 +155,17 @@ def test_a_finished_run_of_another_config_is_not_taken_for_this_one(
     assert _digest(out) == before
 
 
-def _unfinished(out: Path, uninterrupted: Path) -> Path:
-    """A copy of the finished run without DONE: what a killed run leaves."""
+def _finished(out: Path, uninterrupted: Path) -> Path:
+    """A copy of the finished run as ``out/method-d/seed-0``."""
     rdir = out / "method-d" / "seed-0"
     rdir.parent.mkdir(parents=True)
     subprocess.run(["cp", "-r", str(uninterrupted), str(rdir)], check=True)
+    return rdir
+
+
+def _unfinished(out: Path, uninterrupted: Path) -> Path:
+    """A copy of the finished run without DONE: what a killed run leaves."""
+    rdir = _finished(out, uninterrupted)
     (rdir / "DONE").unlink()
     return rdir
 

@@ -30,9 +30,8 @@ def _evals(rdir: Path) -> list[dict[str, str]]:
 
 
 def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
     config = load_config("method-b", None, TINY)
     # Seed 2 is an unfinished run of this config whose checkpoint is broken: it must fail alone.
     bad = store.run_dir(tmp_path, "method-b", 2)
@@ -98,12 +97,9 @@ def test_unknown_backend_and_an_address_without_ray_are_refused(tmp_path: Path) 
     assert list(tmp_path.iterdir()) == []
 
 
-def test_the_ray_backend_gives_the_same_results_as_local_processes(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_the_ray_backend_gives_the_same_results_as_local_processes(tmp_path: Path) -> None:
     """Each (method, seed) is a Ray task; its files come back to the driver and are written here."""
     pytest.importorskip("ray")
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
     run_methods(["method-d"], [0, 1], out=tmp_path / "local", overrides=TINY, progress=False)
     run_methods(
         ["method-d"], [0, 1], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False
@@ -120,9 +116,8 @@ def test_the_ray_backend_gives_the_same_results_as_local_processes(
 
 
 def test_several_methods_share_one_pool_and_are_checked_before_anything_is_written(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path,
 ) -> None:
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
     # a bad second method: nothing of the first one is written either
     with pytest.raises(DqnRobotError, match="unknown method 'method-z'"):
         run_methods(["method-a", "method-z"], [0], out=tmp_path, overrides=TINY, progress=False)
