@@ -55,6 +55,10 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     assert out["act_ms"] < out["update_ms"]
     # one learning step is at least an update: steps/s cannot beat 1000 / update_ms by much
     assert out["train_steps_per_s"] < 1.5 * 1000 / out["update_ms"]
+    # drawn at the paper's 1.6 draws per transition per target, the cache serves about half
+    # (1 - (1 - e^-1.6) / 1.6 = 0.50), not every value
+    assert 0.3 < out["target_cache_hit_rate"] < 0.7
+    assert isinstance(out["fused_kernels"], bool)
 
 
 def test_baseline_is_the_papers_update() -> None:

@@ -215,3 +215,78 @@ def test_bad_settings_and_inputs_raise(paper: Config) -> None:
     with pytest.raises(ValueError, match="actions, rewards, dones"):
         learner.update(bad)
     assert learner.q_values(np.stack([state(0), state(9)])).shape == (2, 4)
+
+
+def _random_batches(n: int, size: int = 8, seed: int = 0) -> list[Batch]:
+    rng = np.random.default_rng(seed)
+    return [
+        Batch(
+            rng.integers(0, 256, (size, 2, 30, 50), dtype=np.uint8),
+            rng.integers(0, 4, size),
+            rng.normal(size=size).astype(np.float32),
+            rng.integers(0, 256, (size, 2, 30, 50), dtype=np.uint8),
+            (rng.random(size) < 0.3).astype(np.float32),
+        )
+        for _ in range(n)
+    ]
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_one_flat_rmsprop_step_is_the_per_parameter_step(paper: Config, precision: str) -> None:
+    config = cfg(paper, learning_rate=1e-3, precision=precision)
+    flat = DQNLearner(config, seed=0)
+    per_param = DQNLearner(config, seed=0)
+    per_param.optimizer = torch.optim.RMSprop(
+        per_param.online.parameters(),
+        lr=config.learning_rate,
+        alpha=config.rmsprop_alpha,
+        eps=config.rmsprop_eps,
+    )
+    for b in _random_batches(5):
+        assert flat.update(b) == per_param.update(b)
+    assert same(params(flat.online), params(per_param.online))
+    # every parameter is a view of the flat tensor, the gradient a view of the flat gradient
+    start = 0
+    for p in flat.online.parameters():
+        n = p.numel()
+        in_memory_order = p.grad.permute(*_memory_order(p)).reshape(-1)
+        assert torch.equal(in_memory_order, flat.flat.grad[start : start + n])
+        start += n
+    assert start == flat.flat.data.numel() and flat.flat.grad.abs().sum() > 0
+
+
+def _memory_order(p: torch.Tensor) -> tuple[int, ...]:
+    return (0, 2, 3, 1) if p.dim() == 4 and not p.is_contiguous() else tuple(range(p.dim()))
+
+
+def test_a_gradient_cut_off_the_flat_tensor_is_an_error(paper: Config) -> None:
+    learner = DQNLearner(paper, seed=0)
+    batch = _random_batches(1)[0]
+    learner.update(batch)
+    learner.online.zero_grad(set_to_none=True)  # the new grads would no longer reach RMSProp
+    with pytest.raises(RuntimeError, match="left the flat"):
+        learner.update(batch)
+
+
+def test_checkpoints_with_per_parameter_optimiser_state_still_load(paper: Config) -> None:
+    config = cfg(paper, learning_rate=1e-3)
+    learner = DQNLearner(config, seed=0)
+    batches = _random_batches(6)
+    for b in batches[:3]:
+        learner.update(b)
+    state = learner.state_dict()
+    # the layout of checkpoints written before the parameters were flat: one state per parameter
+    flat_state = state["optimizer"]["state"][0]
+    old_state, start = {}, 0
+    for i, p in enumerate(learner.online.parameters()):
+        n = p.numel()
+        sq = flat_state["square_avg"][start : start + n]
+        shaped = torch.empty_like(p).copy_(sq.as_strided(p.shape, p.stride()))
+        old_state[i] = {"step": flat_state["step"].clone(), "square_avg": shaped}
+        start += n
+    group = {**state["optimizer"]["param_groups"][0], "params": list(range(len(old_state)))}
+    old = {**state, "optimizer": {"state": old_state, "param_groups": [group]}}
+    copy = DQNLearner(config, seed=5)
+    copy.load_state_dict(old)
+    for b in batches[3:]:
+        assert learner.update(b) == copy.update(b)

@@ -203,3 +203,26 @@ def test_state_dict_of_other_shape_is_refused() -> None:
     mem = ReplayMemory(20)
     with pytest.raises(DqnRobotError, match="does not fit"):
         ReplayMemory(30).load_state_dict(mem.state_dict())
+
+
+def test_transition_ids_name_each_transition_for_its_whole_life() -> None:
+    # A small memory that wraps and evicts by frames: the id of a sampled transition must still
+    # be the number of the add that stored it, also after a checkpoint round trip.
+    mem = ReplayMemory(9, seed=1)
+    added = fill(mem, [(5, "terminated"), (9, "truncated"), (4, "terminated"), (8, "open")])
+    by_obs = {codes(tr[0]): n for n, tr in enumerate(added)}
+    alive = {by_obs[codes(mem.transition(i).obs[0])] for i in range(len(mem))}
+    assert alive == set(range(len(added) - len(mem), len(added)))  # the newest ones, numbered
+    for _ in range(20):
+        b = mem.sample(8)
+        assert b.transition_ids.dtype == np.int64
+        assert [by_obs[codes(o)] for o in b.obs] == b.transition_ids.tolist()
+    assert mem.transition(-1).transition_ids.tolist() == [len(added) - 1]
+
+    buf = io.BytesIO()
+    torch.save(mem.state_dict(), buf)
+    buf.seek(0)
+    again = ReplayMemory(9)
+    again.load_state_dict(torch.load(buf, weights_only=True))
+    b1, b2 = mem.sample(8), again.sample(8)
+    np.testing.assert_array_equal(b1.transition_ids, b2.transition_ids)

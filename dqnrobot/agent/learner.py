@@ -21,8 +21,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dqnrobot.agent.flat_params import FlatParameters
 from dqnrobot.agent.network import PRECISIONS, QNetwork
 from dqnrobot.agent.replay import Batch
+from dqnrobot.agent.target_cache import TargetValueCache
 from dqnrobot.config import Config
 from dqnrobot.errors import DqnRobotError
 
@@ -52,15 +54,27 @@ class DQNLearner:
         seed: seeds the initial weights (through a forked torch RNG, so the caller's global torch
             RNG is left untouched); the same seed gives the same initial networks.
         device: overrides ``config.device`` when given (``"cpu"``, ``"cuda"``, ``"auto"``).
+        target_cache: keep Q-hat(s', .) of replayed transitions until the target changes
+            (agent/target_cache.py) on the CPU fast path (``precision = "bf16"``), where a state's
+            Q-values do not depend on the rest of its batch, so the cache changes no value. The
+            fp32 reference and CUDA never cache: their kernels may pick another algorithm for
+            another batch size, and a cached value could then differ in the last bit.
 
     Attributes:
         online: the network Q that is trained and that ``act`` follows.
         target: the network Q-hat that gives the targets y; a frozen copy of ``online`` taken by
             ``sync_target`` (the loop calls it every C steps).
         updates: minibatch updates done so far.
+        cache: the ``TargetValueCache``, or None when built with ``target_cache=False``.
     """
 
-    def __init__(self, config: Config, seed: int, device: str | None = None) -> None:
+    def __init__(
+        self,
+        config: Config,
+        seed: int,
+        device: str | None = None,
+        target_cache: bool = True,
+    ) -> None:
         if config.precision not in PRECISIONS:
             raise DqnRobotError(
                 f"precision = {config.precision!r}; choose one of {', '.join(PRECISIONS)}"
@@ -86,13 +100,22 @@ class DQNLearner:
         # network has no dropout or batch norm, so train/eval behave the same).
         self.target.requires_grad_(False)
         self.target.eval()
+        # One flat tensor for all of Q's parameters and one for their gradients: the RMSProp step
+        # is then a handful of operator calls, the same arithmetic (agent/flat_params.py).
+        self.flat = FlatParameters(self.online)
         self.optimizer = torch.optim.RMSprop(
-            self.online.parameters(),
+            [self.flat.data],
             lr=config.learning_rate,
             alpha=config.rmsprop_alpha,
             eps=config.rmsprop_eps,
         )
         self.updates = 0
+        exact = config.precision == "bf16" and self.device.type == "cpu"
+        self.cache = (
+            TargetValueCache(config.replay_capacity, NUM_ACTIONS)
+            if target_cache and exact
+            else None
+        )
 
     # ------------------------------------------------------------------ acting
     def _state_tensor(self, obs: np.ndarray) -> tuple[torch.Tensor, bool]:
@@ -145,7 +168,13 @@ class DQNLearner:
 
     # ------------------------------------------------------------------ learning
     def _batch_tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
-        obs, actions, rewards, next_obs, dones = batch
+        obs, actions, rewards, next_obs, dones = (
+            batch.obs,
+            batch.actions,
+            batch.rewards,
+            batch.next_obs,
+            batch.dones,
+        )
         if obs.ndim != 4 or obs.shape[1:] != STATE_SHAPE or next_obs.shape != obs.shape:
             raise ValueError(
                 f"batch states must be (B, {', '.join(map(str, STATE_SHAPE))}), "
@@ -168,11 +197,21 @@ class DQNLearner:
 
     @torch.no_grad()
     def td_target(
-        self, rewards: torch.Tensor, next_obs: torch.Tensor, dones: torch.Tensor
+        self,
+        rewards: torch.Tensor,
+        next_obs: torch.Tensor,
+        dones: torch.Tensor,
+        ids: np.ndarray | None = None,
     ) -> torch.Tensor:
         """y = r + gamma * (1 - done) * Q-hat(s', a*), with a* = argmax Q-hat (vanilla) or
-        argmax Q (Double DQN). Tensors on ``self.device``; returns float32 ``(B,)``."""
-        next_q_target = self.target(next_obs).float()
+        argmax Q (Double DQN). Tensors on ``self.device``; returns float32 ``(B,)``.
+
+        ``ids`` (``Batch.transition_ids``) lets the target-value cache serve the Q-hat(s', .)
+        it already has; without them every next state is forwarded."""
+        if self.cache is not None and ids is not None:
+            next_q_target = self.cache.target_q(self.target, next_obs, ids)
+        else:
+            next_q_target = self.target(next_obs).float()
         if self.double_dqn:
             best = self.online(next_obs).argmax(dim=1, keepdim=True)
             next_value = next_q_target.gather(1, best).squeeze(1)
@@ -187,11 +226,10 @@ class DQNLearner:
         rewards: torch.Tensor,
         next_obs: torch.Tensor,
         dones: torch.Tensor,
+        ids: np.ndarray | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The loss of one minibatch and Q(s, .) of its states (for the max-Q statistic).
-
-        A faster path (autocast, channels-last) wraps this same computation; keep it pure."""
-        y = self.td_target(rewards, next_obs, dones)
+        """The loss of one minibatch and Q(s, .) of its states (for the max-Q statistic)."""
+        y = self.td_target(rewards, next_obs, dones, ids)
         q_all = self.online(obs).float()
         q_taken = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
         if self.loss_name == "mse":
@@ -213,9 +251,10 @@ class DQNLearner:
             batch of max_a Q(s_j, a) of the online network (the usual DQN health signal).
         """
         obs, actions, rewards, next_obs, dones = self._batch_tensors(batch)
-        loss, q_all = self._loss(obs, actions, rewards, next_obs, dones)
-        self.optimizer.zero_grad(set_to_none=True)
+        loss, q_all = self._loss(obs, actions, rewards, next_obs, dones, batch.transition_ids)
+        self.flat.zero_grad()
         loss.backward()
+        self.flat.check()
         self.optimizer.step()
         self.updates += 1
         return float(loss.item()), float(q_all.detach().max(dim=1).values.mean().item())
@@ -247,7 +286,24 @@ class DQNLearner:
         try:
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])
-            self.optimizer.load_state_dict(state["optimizer"])
+            self.optimizer.load_state_dict(self._flat_optimizer_state(state["optimizer"]))
         except (RuntimeError, ValueError, KeyError) as e:
             raise DqnRobotError(f"learner checkpoint does not fit this network: {e}") from None
         self.updates = int(state["updates"])
+
+    def _flat_optimizer_state(self, opt_state: dict[str, Any]) -> dict[str, Any]:
+        """A checkpoint's RMSProp state for the flat parameter tensor. Checkpoints written before
+        the parameters were flat hold one state per parameter: they are joined, in place order."""
+        n_params = len(self.flat.params)
+        per_param = opt_state.get("param_groups", [{}])[0].get("params", [])
+        if len(per_param) != n_params or n_params == 1:
+            return opt_state
+        states = [opt_state["state"].get(i) for i in per_param]
+        group = {**opt_state["param_groups"][0], "params": [0]}
+        if any(st is None for st in states):  # no step taken yet: nothing to join
+            return {"state": {}, "param_groups": [group]}
+        flat_state = {
+            "step": states[0]["step"],
+            "square_avg": self.flat.flatten_like([st["square_avg"] for st in states]),
+        }
+        return {"state": {0: flat_state}, "param_groups": [group]}

@@ -16,7 +16,9 @@ padding, stride or input scaling; docs/choices/agent.md records what we chose an
 Two ways to compute the same function (``precision``, docs/choices/speed.md has the timings):
     "fp32"  the layers above as written: contiguous NCHW, float32 throughout (the reference).
     "bf16"  the fast path: channels-last tensors, max-pool *before* ReLU (ReLU is monotone, so
-            relu(maxpool(x)) == maxpool(relu(x)) with 4x fewer elements to rectify), and on the CPU
+            relu(maxpool(x)) == maxpool(relu(x))), both in one fused pass, the first conv's weight
+            gradient taken over row-unfolded pixels (agent/fused.py: two small C++ kernels, plain
+            operators with the same numbers where they cannot be built), and on the CPU
             bf16 autocast (oneDNN runs the convolutions on the AMX / AVX-512-bf16 units); weights
             stay float32 masters, Q-values come out as float32. On a GPU it is the same layout
             and pool order in float32 (no autocast: the GPU is fast enough without it).
@@ -25,9 +27,9 @@ Two ways to compute the same function (``precision``, docs/choices/speed.md has 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from dqnrobot.agent.fused import first_conv, pool_relu, scale_pixels
 from dqnrobot.errors import DqnRobotError
 
 #: Side of the square convolution filters (§4.3: "8x8 weight filters").
@@ -36,6 +38,8 @@ KERNEL = 8
 FILTERS = 32
 #: Nodes of the hidden fully connected layer (§4.3: 256).
 HIDDEN = 256
+#: Pixels 0..255 -> [0, 1].
+_SCALE = 1.0 / 255.0
 #: The ways ``QNetwork`` can compute its function (see the module docstring).
 PRECISIONS = ("fp32", "bf16")
 
@@ -125,11 +129,20 @@ class QNetwork(nn.Module):
         conv1, _, _, conv2, _, _, _ = self.features
         cpu = x.device.type == "cpu"
         dtype = torch.bfloat16 if cpu else conv1.weight.dtype
+        pixels = x
         # uint8 0..255 is exact in bf16; one multiply by 1/255 then rounds once.
-        x = (x.to(dtype) * (1.0 / 255.0)).contiguous(memory_format=torch.channels_last)
+        if cpu:
+            x = scale_pixels(x, _SCALE)
+        else:
+            x = (x.to(dtype) * _SCALE).contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu):
-            x = torch.relu(F.max_pool2d(conv1(x), 2))
-            x = torch.relu(F.max_pool2d(conv2(x), 2))
+            if cpu:
+                # The cast autocast would make, spelled out: first_conv takes bf16 weights.
+                w, b = conv1.weight.to(torch.bfloat16), conv1.bias.to(torch.bfloat16)
+                x = pool_relu(first_conv(x, w, b, pixels, _SCALE))
+            else:
+                x = pool_relu(conv1(x))
+            x = pool_relu(conv2(x))
             # flatten(1) of an NHWC tensor copies into NCHW order: the same 448 features, in the
             # same order, as the reference, so fc weights mean the same in both paths.
             q = self.head(x.flatten(1))

@@ -36,6 +36,9 @@ class Batch(NamedTuple):
     rewards: np.ndarray  #: (B,) float32, r_j
     next_obs: np.ndarray  #: (B, stack, H, W) uint8, s_{j+1}
     dones: np.ndarray  #: (B,) float32, 1.0 where s_{j+1} is terminal (a collision), else 0.0
+    #: (B,) int64 transition numbers (the n-th transition ever added is number n), or None: they
+    #: name a transition for its whole life in the memory (agent/target_cache.py keys on them).
+    transition_ids: np.ndarray | None = None
 
 
 class ReplayMemory:
@@ -88,6 +91,7 @@ class ReplayMemory:
         self._terminated = np.zeros(self.capacity, dtype=bool)
         self._start = 0  # slot of the oldest transition
         self._size = 0  # transitions alive
+        self._added = 0  # transitions ever added: the oldest alive is number _added - _size
         self._frames_written = 0  # absolute number of the next frame
         self._episode_open = False  # the next add continues an episode
         self._last_ids = np.zeros(self.stack, dtype=np.int64)  # frames of the last next_obs
@@ -186,6 +190,7 @@ class ReplayMemory:
         self._rewards[slot] = reward
         self._terminated[slot] = bool(terminated)
         self._size += 1
+        self._added += 1
         # Evict the oldest transitions whose frames the ring has just overwritten. Frame numbers
         # grow with the transitions, so they are always the oldest ones.
         oldest_alive = self._frames_written - self.frame_capacity
@@ -210,7 +215,8 @@ class ReplayMemory:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if batch_size > self._size:
             raise ValueError(f"cannot sample {batch_size} transitions, only {self._size} stored")
-        slots = (self._start + self._rng.integers(0, self._size, size=batch_size)) % self.capacity
+        ages = self._rng.integers(0, self._size, size=batch_size)  # 0 = the oldest alive
+        slots = (self._start + ages) % self.capacity
         slots_ids = self._ids[slots] % self.frame_capacity  # (B, stack + 1)
         return Batch(
             obs=self._frames[slots_ids[:, : self.stack]],
@@ -218,6 +224,7 @@ class ReplayMemory:
             rewards=self._rewards[slots].copy(),
             next_obs=self._frames[slots_ids[:, 1:]],
             dones=self._terminated[slots].astype(np.float32),
+            transition_ids=self._added - self._size + ages,
         )
 
     def transition(self, i: int) -> Batch:
@@ -232,6 +239,7 @@ class ReplayMemory:
             rewards=self._rewards[[slot]].copy(),
             next_obs=self._frames[ids[None, 1:]],
             dones=self._terminated[[slot]].astype(np.float32),
+            transition_ids=np.array([self._added - self._size + i % self._size], dtype=np.int64),
         )
 
     # ------------------------------------------------------------------ checkpoints
@@ -250,6 +258,7 @@ class ReplayMemory:
             "stack": self.stack,
             "frame_capacity": self.frame_capacity,
             "frames_written": self._frames_written,
+            "added": self._added,
             "first_frame": first_frame,
             "frames": torch.from_numpy(self._frames[frame_numbers]),
             "ids": torch.from_numpy(self._ids[order]),
@@ -283,6 +292,8 @@ class ReplayMemory:
         self._rewards[:size] = state["rewards"].numpy()
         self._terminated[:size] = state["terminated"].numpy()
         self._frames_written = written
+        # Checkpoints from before transition numbers existed: number the live ones from 0.
+        self._added = int(state.get("added", size))
         self._episode_open = bool(state["episode_open"])
         self._last_ids = np.asarray(state["last_ids"], dtype=np.int64)
         self._rng = np.random.default_rng()

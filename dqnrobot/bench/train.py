@@ -1,14 +1,16 @@
 """`dqnrobot bench train`: how fast the learner, the env and a whole training step are, and how much
 memory a run with a full replay memory takes.
 
-Every number is measured in this one process and run (except peak RSS, which gets a fresh
-subprocess so that the other measurements do not inflate it). The yardstick is
-:class:`BaselineUpdate`, a plain fp32 eager DQN update of the paper's network written here,
-independently of ``dqnrobot.agent``; ``update_speedup`` is its time over the project's own
-``DQNLearner.update`` on the same batches, timed in interleaved rounds so that the load of other
-processes on this shared machine hits both alike. Times are CPU seconds of this process
-(``time.process_time``): on a busy machine wall time also counts the moments another process had
-the core, CPU time does not; the wall-clock medians are in the JSON too.
+Every number is measured in this one run. The yardstick is :class:`BaselineUpdate`, a plain fp32
+eager DQN update of the paper's network written here, independently of ``dqnrobot.agent``;
+``update_speedup`` is its time over the project's own ``DQNLearner.update`` on the same batches,
+each in its own process (the baseline's a plain script's, the project's with the allocator set as
+training sets it), timed in alternating rounds so that the load of other processes on this shared
+machine hits both alike. ``update_speedup_same_allocator`` compares with the baseline under the
+project's allocator setting too. The env and the end-to-end loop are measured in this process;
+peak RSS gets a fresh subprocess so that the other measurements do not inflate it. Times are CPU
+seconds of the measuring process (``time.process_time``): on a busy machine wall time also counts
+the moments another process had the core, CPU time does not; wall-clock medians are in the JSON.
 """
 
 from __future__ import annotations
@@ -136,46 +138,144 @@ def _interleaved(
     return {k: (statistics.median(cpu[k]), statistics.median(wall[k])) for k in fns}
 
 
-def _bench_updates(config: Config, quick: bool) -> dict[str, Any]:
+#: How many times the paper's run draws each transition while one target network lasts, with a
+#: full memory: batch 32 x C 5,000 / capacity 100,000. The update benchmark keeps this ratio, so
+#: the target-value cache (agent/target_cache.py) saves there what it saves in a real run.
+DRAWS_PER_TARGET = 32 * 5_000 / 100_000
+
+
+#: The sides of the update benchmark, each in its own process (see ``_bench_updates``).
+ROLES = ("baseline", "project", "baseline_kept_memory")
+
+
+def _update_plan(config: Config, quick: bool) -> tuple[int, int, int, Any, list[Any]]:
+    """(warm-up updates, rounds, updates per round, memory, batches): the same in every worker."""
+    warm = 3 if quick else 10  # oneDNN primitive caches, allocator
+    rounds, per_round = (5, 3) if quick else (15, 10)
+    timed = rounds * per_round
+    size = round(timed * config.batch_size / DRAWS_PER_TARGET)
+    memory = _random_memory(size, size)
+    batches = [memory.sample(config.batch_size) for _ in range(warm + timed)]
+    return warm, rounds, per_round, memory, batches
+
+
+def _update_worker(conn: Any, role: str, quick: bool) -> None:
+    """One side of the update benchmark: times ``per_round`` updates whenever the parent asks.
+
+    ``baseline`` is a plain script's process (glibc's default allocator); ``project`` and
+    ``baseline_kept_memory`` set the allocator as ``dqnrobot run`` does
+    (experiment/allocator.py), so the last one tells how much of the gap that alone makes."""
     from dqnrobot.agent.learner import DQNLearner
+    from dqnrobot.experiment.allocator import keep_freed_memory
 
-    memory = _random_memory(5_000, 5_000)
-    batches = [memory.sample(config.batch_size) for _ in range(32)]
-    learner = DQNLearner(config, seed=0)
-    baseline = BaselineUpdate(config, seed=0)
-    it = {"b": 0, "l": 0}
+    torch.set_num_threads(THREADS)
+    if role != "baseline":
+        keep_freed_memory()
+    config = load_config(str(experiments_dir() / "paper.toml"))
+    warm, _, per_round, memory, batches = _update_plan(config, quick)
+    it = iter(batches)
+    if role == "project":
+        learner = DQNLearner(config, seed=0)
 
-    def base_step() -> None:
-        baseline.update(batches[it["b"] % len(batches)])
-        it["b"] += 1
+        def step() -> None:
+            if learner.updates == warm:  # a new target: the cache starts empty, as after a clone
+                learner.sync_target()
+                learner.cache.hits = learner.cache.misses = 0
+            learner.update(next(it))
+    else:
+        baseline = BaselineUpdate(config, seed=0)
 
-    def learner_step() -> None:
-        learner.update(batches[it["l"] % len(batches)])
-        it["l"] += 1
+        def step() -> None:
+            baseline.update(next(it))
 
-    for _ in range(3 if quick else 10):  # warm-up: oneDNN primitive caches, allocator
-        base_step()
-        learner_step()
-    times = _interleaved(
-        {"baseline": base_step, "update": learner_step},
-        rounds=5 if quick else 15,
-        per_round=3 if quick else 10,
-    )
-    obs = batches[0].obs[0]
+    for _ in range(warm):
+        step()
+    conn.send("ready")
+    while (msg := conn.recv()) != "stop":
+        if msg == "round":
+            c0, w0 = time.process_time(), time.perf_counter()
+            for _ in range(per_round):
+                step()
+            conn.send(
+                (
+                    (time.process_time() - c0) / per_round * 1e3,
+                    (time.perf_counter() - w0) / per_round * 1e3,
+                )
+            )
+        elif msg == "extras":
+            conn.send(_project_extras(learner, memory, batches[0].obs[0], config, quick))
+
+
+def _project_extras(
+    learner: Any, memory: Any, obs: np.ndarray, config: Config, quick: bool
+) -> dict[str, Any]:
+    """Act and sample times, and the cache's hit rate over the timed updates."""
+    from dqnrobot.agent import fused
+
     rng = np.random.default_rng(0)
-    act = _interleaved({"act": lambda: learner.act(obs, 0.0, rng)}, 5, 20 if quick else 200)
-    sample = _interleaved(
-        {"sample": lambda: memory.sample(config.batch_size)}, 5, 20 if quick else 200
-    )
-    base, upd = times["baseline"], times["update"]
+    n = 20 if quick else 200
+    act = _interleaved({"act": lambda: learner.act(obs, 0.0, rng)}, 5, n)
+    sample = _interleaved({"sample": lambda: memory.sample(config.batch_size)}, 5, n)
+    cache = learner.cache
+    return {
+        "target_cache_hit_rate": cache.hits / max(1, cache.hits + cache.misses),
+        "fused_kernels": fused.available(),
+        "act_ms": act["act"][0],
+        "sample_ms": sample["sample"][0],
+    }
+
+
+def _bench_updates(quick: bool) -> dict[str, Any]:
+    """Baseline vs ``DQNLearner.update`` on the same fresh minibatches of one target period.
+
+    Each side runs in its own process (``_update_worker``), and the rounds alternate between them,
+    so a busy moment of this shared machine hits all alike. The baseline's process is a plain
+    script's; the project's sets the allocator as training does. The timed updates are exactly
+    one target network's life (a sync right before them), drawn from a memory sized so that each
+    transition is drawn ``DRAWS_PER_TARGET`` times on average, as in a paper run with a full
+    memory: the target-value cache then hits as often as it does there (~50 %), not more."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    conns, procs = {}, []
+    for role in ROLES:
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_update_worker, args=(child, role, quick), daemon=True)
+        proc.start()
+        conns[role] = parent
+        procs.append(proc)
+    try:
+        for conn in conns.values():
+            conn.recv()  # "ready": built and warmed up
+        rounds = 5 if quick else 15  # as _update_plan
+        cpu: dict[str, list[float]] = {r: [] for r in ROLES}
+        wall: dict[str, list[float]] = {r: [] for r in ROLES}
+        for _ in range(rounds):
+            for role, conn in conns.items():
+                conn.send("round")
+                c, w = conn.recv()
+                cpu[role].append(c)
+                wall[role].append(w)
+        conns["project"].send("extras")
+        extras = conns["project"].recv()
+        for conn in conns.values():
+            conn.send("stop")
+    finally:
+        for proc in procs:
+            proc.join(timeout=30)
+            if proc.is_alive():
+                proc.kill()
+    med = {r: (statistics.median(cpu[r]), statistics.median(wall[r])) for r in ROLES}
+    base, upd, kept = med["baseline"], med["project"], med["baseline_kept_memory"]
     return {
         "baseline_update_ms": base[0],
         "update_ms": upd[0],
         "update_speedup": base[0] / upd[0],
+        "baseline_kept_memory_update_ms": kept[0],
+        "update_speedup_same_allocator": kept[0] / upd[0],
         "baseline_update_wall_ms": base[1],
         "update_wall_ms": upd[1],
-        "act_ms": act["act"][0],
-        "sample_ms": sample["sample"][0],
+        **extras,
     }
 
 
@@ -199,11 +299,15 @@ def _bench_env(steps: int) -> dict[str, Any]:
 
 def _bench_train_loop(config: Config, quick: bool) -> dict[str, Any]:
     """End-to-end learning steps per second of the project's own loop (train_seed), after the
-    warm-up: env step + replay add + sample + update + act, everything a run does per step."""
+    warm-up: env step + replay add + sample + update + act, everything a run does per step.
+    The target is cloned at the paper's draws-per-transition ratio for this run's memory."""
     from dqnrobot.experiment.loop import train_seed
 
     warmup = 300 if quick else 1_000
     learning = 300 if quick else 2_000
+    # Clone the target as often, relative to this short run's memory (~warmup + learning / 2
+    # transitions on average), as the paper does with a full one: the cache hits as often.
+    clone_every = max(1, round(DRAWS_PER_TARGET * (warmup + learning / 2) / config.batch_size))
     cfg = load_config(
         "method-d",  # the heaviest method: Profit Sharing and best-target reuse on
         overrides=[
@@ -211,6 +315,7 @@ def _bench_train_loop(config: Config, quick: bool) -> dict[str, Any]:
             f"test_interval={learning}",
             "num_tests=1",
             "test_max_steps=1",
+            f"target_update_interval={clone_every}",
             f"precision={config.precision!r}",
             f"device={config.device!r}",
         ],
@@ -237,6 +342,8 @@ def _bench_train_loop(config: Config, quick: bool) -> dict[str, Any]:
 _RSS_SCRIPT = """
 import json, resource, sys, torch
 torch.set_num_threads(1)
+from dqnrobot.experiment.allocator import keep_freed_memory
+keep_freed_memory()  # as training does: the process keeps its peak heap
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import load_config
 from dqnrobot.agent.learner import DQNLearner
@@ -297,6 +404,9 @@ def _table(out: dict[str, Any]) -> str:
         ("baseline_update_ms", "plain fp32 eager update (yardstick)", "{:.2f}"),
         ("update_ms", f"DQNLearner.update ({out['precision']})", "{:.2f}"),
         ("update_speedup", "baseline / update  (target >= 5)", "{:.2f}"),
+        ("baseline_kept_memory_update_ms", "  baseline, allocator set as training", "{:.2f}"),
+        ("update_speedup_same_allocator", "  that / update", "{:.2f}"),
+        ("target_cache_hit_rate", "  target values served by the cache", "{:.2f}"),
         ("act_ms", "DQNLearner.act, greedy", "{:.3f}"),
         ("sample_ms", "ReplayMemory.sample(32)", "{:.3f}"),
         ("env_steps_per_s", "make_env steps / s  (target >= 2000)", "{:.0f}"),
@@ -311,7 +421,8 @@ def _table(out: dict[str, Any]) -> str:
         lines.append(f"{key:30s} {what:40s} {fmt.format(v) if v is not None else 'missing':>10s}")
     lines.append(
         f"threads {out['threads']}, torch {out['torch']}, {out['cpu']} "
-        f"({', '.join(out['cpu_flags'])}; torch capability {out['cpu_capability']})"
+        f"({', '.join(out['cpu_flags'])}; torch capability {out['cpu_capability']}); "
+        f"fast-path C++ kernels: {'yes' if out.get('fused_kernels') else 'no (plain PyTorch)'}"
     )
     return "\n".join(lines)
 
@@ -341,7 +452,7 @@ def bench_train(json_path: Path | None = None, quick: bool = False) -> dict[str,
         "quick": quick,
     }
     with _torch_threads(THREADS):
-        out.update(_bench_updates(config, quick))
+        out.update(_bench_updates(quick))
         out.update(_bench_env(1_000 if quick else 5_000))
         out.update(_bench_train_loop(config, quick))
     out.update(_bench_memory(config))

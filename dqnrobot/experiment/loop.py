@@ -93,8 +93,10 @@ def train_seed(
     from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
     from dqnrobot.env import make_env, restore, snapshot
     from dqnrobot.errors import DqnRobotError
+    from dqnrobot.experiment.allocator import keep_freed_memory
     from dqnrobot.world.track import load_track
 
+    keep_freed_memory()  # ~20 % of an update was page faults (experiment/allocator.py)
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
     lock = store.RunLock(run_dir)

@@ -33,6 +33,11 @@ import numpy as np
 
 from dqnrobot.errors import DqnRobotError
 
+# OpenCV's own thread pool splits each remap / resize of these tiny images across every core: the
+# wall time barely moves, the CPU time doubles on 2 cores, and parallel training jobs (one core
+# each) then fight over the cores. One thread: 2,600 instead of 1,300 env steps per CPU second.
+cv2.setNumThreads(1)
+
 #: Image size (paper section 4.2: 50 x 30 pixels).
 IMAGE_WIDTH = 50
 IMAGE_HEIGHT = 30

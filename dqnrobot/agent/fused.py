@@ -1,0 +1,200 @@
+"""Two CPU shortcuts of the fast path (``precision = "bf16"``), each with the same numbers as the
+plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
+
+    pool_relu(x)                 relu(max_pool2d(x, 2)) in one pass, forward and backward
+    first_conv(x, w, b, pixels)  conv2d(x, w, b) whose weight gradient is taken over row-unfolded
+                                 uint8 ``pixels`` (an 8x1 convolution over 16 channels, which
+                                 oneDNN runs 2x faster than the 8x8 one over 2 channels)
+
+The kernels (kernels/fast_path.cpp) are compiled with ``torch.utils.cpp_extension`` the first
+time a process needs them (~30 s, then cached by torch under ``TORCH_EXTENSIONS_DIR``, by default
+``~/.cache/torch_extensions``). Where that cannot happen (no C++ compiler, a CUDA tensor, or
+``DQNROBOT_FUSED=0`` in the environment) the plain operators run instead, with one warning when a
+build failed. ``available()`` says which one this process has.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import platform
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+_SOURCE = Path(__file__).with_name("kernels") / "fast_path.cpp"
+#: False: never build or use the kernels (``DQNROBOT_FUSED=0``; tests switch it to compare).
+ENABLED = os.environ.get("DQNROBOT_FUSED", "1") != "0"
+_module: Any = None
+_tried = False
+_CL = torch.channels_last
+
+
+def _load() -> Any:
+    """The compiled extension, or None (a build is tried at most once per process)."""
+    global _module, _tried
+    if not ENABLED:
+        return None
+    if not _tried:
+        _tried = True
+        try:
+            from torch.utils.cpp_extension import load
+
+            _module = load(
+                name=f"dqnrobot_fast_path_{_cpu_tag()}",
+                sources=[str(_SOURCE)],
+                extra_cflags=["-O3", "-march=native"],
+                verbose=False,
+            )
+        except Exception as e:  # any build failure: the plain operators give the same numbers
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            warnings.warn(
+                f"fast-path CPU kernels not built ({type(e).__name__}: {first}); using plain "
+                "PyTorch operators (same numbers, slower)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    return _module
+
+
+def _cpu_tag() -> str:
+    # -march=native code runs only on CPUs with the builder's instruction sets: the build name
+    # carries them, so a cache shared between different machines never hands over a wrong binary.
+    flags = platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = line.split(":", 1)[1]
+                break
+    return hashlib.sha1(flags.encode()).hexdigest()[:10]
+
+
+def available() -> bool:
+    """True when this process runs ``pool_relu`` and ``first_conv`` with the compiled kernels."""
+    return _load() is not None
+
+
+# ---------------------------------------------------------------------------- pool + ReLU
+class _PoolReLU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        want_grad = bool(ctx.needs_input_grad[0])
+        y, argmax = _module.pool_relu_fwd(x, want_grad)
+        if want_grad:
+            ctx.save_for_backward(argmax)
+            ctx.in_hw = (x.shape[2], x.shape[3])
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (argmax,) = ctx.saved_tensors
+        return _module.pool_relu_bwd(grad, argmax, *ctx.in_hw)
+
+
+def pool_relu(x: torch.Tensor) -> torch.Tensor:
+    """``relu(max_pool2d(x, 2))`` of a ``(B, C, H, W)`` tensor, differentiable.
+
+    The kernel takes channels-last bf16 / float32 CPU tensors; anything else goes to ATen.
+    """
+    if (
+        x.device.type == "cpu"
+        and x.dtype in (torch.bfloat16, torch.float32)
+        and x.dim() == 4
+        and x.is_contiguous(memory_format=_CL)
+        and _load() is not None
+    ):
+        return _PoolReLU.apply(x)
+    return torch.relu(F.max_pool2d(x, 2))
+
+
+# ---------------------------------------------------------------------------- first conv
+_pixel_tables: dict[float, torch.Tensor] = {}
+
+
+def _pixel_table(scale: float) -> torch.Tensor:
+    # The 256 bf16 values ``uint8.to(bf16) * scale`` takes, computed by those very torch ops, so
+    # the unfolded input holds the same bits as the one the forward convolution saw.
+    if scale not in _pixel_tables:
+        _pixel_tables[scale] = torch.arange(256, dtype=torch.uint8).to(torch.bfloat16) * scale
+    return _pixel_tables[scale]
+
+
+class _FirstConv(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any,
+        x: torch.Tensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor,
+        pixels: torch.Tensor,
+        scale: float,
+    ) -> torch.Tensor:
+        ctx.save_for_backward(pixels)
+        ctx.weight_shape, ctx.scale = tuple(weight.shape), scale
+        return F.conv2d(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        (pixels,) = ctx.saved_tensors
+        out_ch, in_ch, kh, kw = ctx.weight_shape
+        # rows[b, c * kw + j, y, x] = pixel[b, c, y, x + j] * scale: conv(rows, w_rows) with
+        # w_rows[o, c * kw + j, i, 0] = w[o, c, i, j] is the same sum as conv(x, w).
+        rows = _module.unfold_rows(pixels, _pixel_table(ctx.scale), kw)
+        shape_only = torch.empty(
+            (out_ch, in_ch * kw, kh, 1), dtype=rows.dtype, memory_format=_CL
+        )  # convolution_backward reads only the weight's shape when no input gradient is asked
+        _, grad_rows, grad_bias = torch.ops.aten.convolution_backward(
+            grad.contiguous(memory_format=_CL),
+            rows,
+            shape_only,
+            [out_ch],
+            [1, 1],
+            [0, 0],
+            [1, 1],
+            False,
+            [0, 0],
+            1,
+            [False, True, True],
+        )
+        grad_weight = grad_rows.reshape(out_ch, in_ch, kw, kh).permute(0, 1, 3, 2)
+        return None, grad_weight.contiguous(memory_format=_CL), grad_bias, None, None
+
+
+def first_conv(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    pixels: torch.Tensor,
+    scale: float,
+) -> torch.Tensor:
+    """``conv2d(x, weight, bias)`` (stride 1, no padding) of the network's input layer.
+
+    Args:
+        x: ``(B, C, H, W)`` bf16 channels-last input, ``pixels.to(bf16) * scale``.
+        weight: ``(O, C, kh, kw)`` bf16 weights; bias ``(O,)`` bf16.
+        pixels: the uint8 ``(B, C, H, W)`` frames ``x`` was made from; with the kernels built,
+            the weight gradient is computed from them (same sums, half the time).
+        scale: the factor ``x`` was made with (1 / 255).
+    """
+    if (
+        weight.requires_grad
+        and pixels.dtype == torch.uint8
+        and x.dtype == torch.bfloat16
+        and x.device.type == "cpu"
+        and _load() is not None
+    ):
+        return _FirstConv.apply(x, weight, bias, pixels, scale)
+    return F.conv2d(x, weight, bias)
+
+
+# ---------------------------------------------------------------------------- input
+def scale_pixels(pixels: torch.Tensor, scale: float) -> torch.Tensor:
+    """``(pixels.to(bf16) * scale).contiguous(channels_last)`` of uint8 ``(B, C, H, W)`` frames,
+    in one pass where the kernels are built (the same bits either way)."""
+    if pixels.dtype == torch.uint8 and pixels.device.type == "cpu" and _load() is not None:
+        return _module.scale_pixels(pixels, _pixel_table(scale))
+    return (pixels.to(torch.bfloat16) * scale).contiguous(memory_format=_CL)

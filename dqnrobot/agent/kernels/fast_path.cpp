@@ -1,0 +1,173 @@
+// The fast path's two hand-written CPU kernels (loaded by dqnrobot/agent/fused.py with
+// torch.utils.cpp_extension, compiled on first use). Both give the reference's numbers bit for bit
+// (tests/test_fused.py); they only skip work and memory traffic.
+//
+// 1. pool_relu_fwd / pool_relu_bwd: fused 2x2 max-pool (stride 2, floor) + ReLU on channels-last
+//    tensors. ATen's max-pool of the 32x23x43 first-conv activation, its backward (a zero fill
+//    plus a scatter through int64 indices) and the separate ReLU and its backward cost ~2.5 ms of
+//    an ~11 ms update (docs/choices/speed.md). Here one pass reads a window's four inputs and
+//    writes relu(max) and a one-byte argmax; the backward writes every input gradient once.
+//    relu(maxpool(x)) == maxpool(relu(x)); the first of equal maxima in the order (0,0), (0,1),
+//    (1,0), (1,1) takes the gradient, as in ATen, and relu'(0) = 0, as in threshold_backward.
+//
+// 2. unfold_rows: the first convolution's input (2 channels of uint8 pixels) unfolded along the
+//    width, so that its weight gradient can run as an 8x1 convolution over 16 channels, which
+//    oneDNN computes 2x faster than the 8x8 one over 2 channels, with the same sums.
+#include <torch/extension.h>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+#include <cmath>
+
+static inline float bf2f(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; std::memcpy(&f, &u, 4); return f; }
+
+template <typename T> static inline float tof(T v);
+template <> inline float tof<float>(float v) { return v; }
+template <> inline float tof<uint16_t>(uint16_t v) { return bf2f(v); }
+
+// x: (B, H, W, C) contiguous (an NHWC tensor's memory); y: (B, Ho, Wo, C); idx: same as y or null
+template <typename T>
+static void fwd_kernel(const T* x, T* y, uint8_t* idx, int64_t B, int64_t H, int64_t W, int64_t C) {
+  const int64_t Ho = H / 2, Wo = W / 2;
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t oh = 0; oh < Ho; ++oh)
+      for (int64_t ow = 0; ow < Wo; ++ow) {
+        const T* p00 = x + ((b * H + 2 * oh) * W + 2 * ow) * C;
+        const T* p01 = p00 + C;
+        const T* p10 = p00 + W * C;
+        const T* p11 = p10 + C;
+        T* out = y + ((b * Ho + oh) * Wo + ow) * C;
+        uint8_t* io = idx ? idx + ((b * Ho + oh) * Wo + ow) * C : nullptr;
+        for (int64_t c = 0; c < C; ++c) {
+          float v0 = tof<T>(p00[c]), v1 = tof<T>(p01[c]), v2 = tof<T>(p10[c]), v3 = tof<T>(p11[c]);
+          float m = v0; uint8_t k = 0; T mv = p00[c];
+          // As ATen: a NaN wins the window and ReLU passes it on, but it takes no gradient.
+          if (v1 > m || std::isnan(v1)) { m = v1; k = 1; mv = p01[c]; }
+          if (v2 > m || std::isnan(v2)) { m = v2; k = 2; mv = p10[c]; }
+          if (v3 > m || std::isnan(v3)) { m = v3; k = 3; mv = p11[c]; }
+          bool pos = m > 0.f;
+          out[c] = (pos || std::isnan(m)) ? mv : T(0);
+          if (io) io[c] = pos ? k : 4;   // 4: the ReLU cut it, no gradient
+        }
+      }
+}
+
+static void check_input(const torch::Tensor& x, const char* name) {
+  TORCH_CHECK(x.device().is_cpu(), name, " must be a CPU tensor");
+  TORCH_CHECK(x.dim() == 4, name, " must be (B, C, H, W)");
+  TORCH_CHECK(x.scalar_type() == torch::kBFloat16 || x.scalar_type() == torch::kFloat,
+              name, " must be bfloat16 or float32");
+  TORCH_CHECK(x.is_contiguous(at::MemoryFormat::ChannelsLast), name, " must be channels-last");
+}
+
+std::vector<torch::Tensor> pool_relu_fwd(torch::Tensor x, bool want_idx) {
+  // x logical (B, C, H, W) in channels_last memory
+  check_input(x, "x");
+  TORCH_CHECK(x.size(2) >= 2 && x.size(3) >= 2, "x must be at least 2x2");
+  auto B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  auto y = torch::empty({B, C, H / 2, W / 2}, x.options().memory_format(at::MemoryFormat::ChannelsLast));
+  torch::Tensor idx;
+  if (want_idx) idx = torch::empty({B, H / 2, W / 2, C}, x.options().dtype(torch::kUInt8));
+  if (x.scalar_type() == torch::kBFloat16)
+    fwd_kernel<uint16_t>((const uint16_t*)x.data_ptr(), (uint16_t*)y.data_ptr(), want_idx ? idx.data_ptr<uint8_t>() : nullptr, B, H, W, C);
+  else
+    fwd_kernel<float>(x.data_ptr<float>(), y.data_ptr<float>(), want_idx ? idx.data_ptr<uint8_t>() : nullptr, B, H, W, C);
+  return {y, idx};
+}
+
+template <typename T>
+static void bwd_kernel(const T* gy, const uint8_t* idx, T* gx, int64_t B, int64_t H, int64_t W, int64_t C) {
+  const int64_t Ho = H / 2, Wo = W / 2;
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t h = 0; h < H; ++h) {
+      T* row = gx + (b * H + h) * W * C;
+      if (h >= 2 * Ho) { std::memset(row, 0, W * C * sizeof(T)); continue; }
+      const int64_t oh = h / 2, dy = h % 2;
+      for (int64_t w = 0; w < W; ++w) {
+        T* o = row + w * C;
+        if (w >= 2 * Wo) { std::memset(o, 0, C * sizeof(T)); continue; }
+        const int64_t ow = w / 2, k = dy * 2 + (w % 2);
+        const T* g = gy + ((b * Ho + oh) * Wo + ow) * C;
+        const uint8_t* ix = idx + ((b * Ho + oh) * Wo + ow) * C;
+        for (int64_t c = 0; c < C; ++c) o[c] = (ix[c] == k) ? g[c] : T(0);
+      }
+    }
+}
+
+torch::Tensor pool_relu_bwd(torch::Tensor gy, torch::Tensor idx, int64_t H, int64_t W) {
+  gy = gy.contiguous(at::MemoryFormat::ChannelsLast);
+  check_input(gy, "grad");
+  auto B = gy.size(0), C = gy.size(1);
+  TORCH_CHECK(gy.size(2) == H / 2 && gy.size(3) == W / 2, "grad does not fit a 2x2 pool of HxW");
+  TORCH_CHECK(idx.scalar_type() == torch::kUInt8 && idx.is_contiguous() &&
+              idx.sizes() == torch::IntArrayRef({B, H / 2, W / 2, C}), "idx does not fit grad");
+  auto gx = torch::empty({B, C, H, W}, gy.options().memory_format(at::MemoryFormat::ChannelsLast));
+  if (gy.scalar_type() == torch::kBFloat16)
+    bwd_kernel<uint16_t>((const uint16_t*)gy.data_ptr(), idx.data_ptr<uint8_t>(), (uint16_t*)gx.data_ptr(), B, H, W, C);
+  else
+    bwd_kernel<float>(gy.data_ptr<float>(), idx.data_ptr<uint8_t>(), gx.data_ptr<float>(), B, H, W, C);
+  return gx;
+}
+
+// Row unfold of uint8 frames for the first convolution: out[b, h, x, c * k + j] =
+// table[x[b, c, h, x + j]] (bf16), i.e. the (B, C * k, H, W - k + 1) channels-last input of an
+// equivalent k x 1 convolution. ``table`` maps a pixel 0..255 to its scaled bf16 value; the caller
+// builds it with the very torch ops of the reference path, so the values are the same bits.
+torch::Tensor unfold_rows(torch::Tensor x, torch::Tensor table, int64_t k) {
+  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == torch::kUInt8 && x.dim() == 4,
+              "x must be a (B, C, H, W) uint8 CPU tensor");
+  TORCH_CHECK(table.scalar_type() == torch::kBFloat16 && table.numel() == 256 &&
+              table.is_contiguous(), "table must be 256 contiguous bf16 values");
+  x = x.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3), Wo = W - k + 1;
+  TORCH_CHECK(k >= 1 && Wo >= 1, "k must be in [1, W]");
+  auto out = torch::empty({B, C * k, H, Wo},
+                          table.options().memory_format(at::MemoryFormat::ChannelsLast));
+  const uint8_t* src = x.data_ptr<uint8_t>();
+  const uint16_t* lut = (const uint16_t*)table.data_ptr();
+  uint16_t* dst = (uint16_t*)out.data_ptr();
+  const int64_t CK = C * k;
+  std::vector<uint16_t> scaled(W);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t h = 0; h < H; ++h) {
+      uint16_t* row = dst + (b * H + h) * Wo * CK;
+      for (int64_t c = 0; c < C; ++c) {
+        // Scale the W pixels of this row once, then copy k of them per output position.
+        const uint8_t* in = src + ((b * C + c) * H + h) * W;
+        for (int64_t xi = 0; xi < W; ++xi) scaled[xi] = lut[in[xi]];
+        for (int64_t xo = 0; xo < Wo; ++xo)
+          std::memcpy(row + xo * CK + c * k, scaled.data() + xo, k * sizeof(uint16_t));
+      }
+    }
+  return out;
+}
+
+// uint8 frames (B, C, H, W) -> their scaled bf16 values in channels-last memory, in one pass
+// (what ``x.to(bf16) * scale`` then ``.contiguous(channels_last)`` do in three).
+torch::Tensor scale_pixels(torch::Tensor x, torch::Tensor table) {
+  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == torch::kUInt8 && x.dim() == 4,
+              "x must be a (B, C, H, W) uint8 CPU tensor");
+  TORCH_CHECK(table.scalar_type() == torch::kBFloat16 && table.numel() == 256 &&
+              table.is_contiguous(), "table must be 256 contiguous bf16 values");
+  x = x.contiguous();
+  const int64_t B = x.size(0), C = x.size(1), HW = x.size(2) * x.size(3);
+  auto out = torch::empty({B, C, x.size(2), x.size(3)},
+                          table.options().memory_format(at::MemoryFormat::ChannelsLast));
+  const uint8_t* src = x.data_ptr<uint8_t>();
+  const uint16_t* lut = (const uint16_t*)table.data_ptr();
+  uint16_t* dst = (uint16_t*)out.data_ptr();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t c = 0; c < C; ++c) {
+      const uint8_t* in = src + (b * C + c) * HW;
+      uint16_t* o = dst + b * HW * C + c;
+      for (int64_t i = 0; i < HW; ++i) o[i * C] = lut[in[i]];
+    }
+  return out;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
+  m.def("unfold_rows", &unfold_rows, "uint8 frames -> bf16 row-unfolded NHWC conv input");
+  m.def("pool_relu_fwd", &pool_relu_fwd, "relu(max_pool2d(x, 2)) and argmax bytes, NHWC");
+  m.def("pool_relu_bwd", &pool_relu_bwd, "gradient of pool_relu_fwd w.r.t. x, NHWC");
+}

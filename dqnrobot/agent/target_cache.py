@@ -1,0 +1,93 @@
+"""Q-hat(s', .) of replayed transitions, kept until the target network changes.
+
+The target network Q-hat is frozen for C = 5,000 steps between clones (§3, Fig. 2), and a
+transition's next state never changes, so Q-hat(s_{j+1}, .) is the same number every time the
+transition is drawn within one target period. With the paper's numbers a transition is drawn
+32 x 5,000 / 100,000 = 1.6 times per period on average, so about half the target forwards of a
+full memory recompute a value already computed. This cache keeps them: the learner forwards only
+the transitions it has not seen since the target last changed.
+
+It changes no number: on the CPU the network's output for one state does not depend on which other
+states share its batch (tests/test_target_cache.py checks this bit for bit), so a cached value is
+exactly the value a fresh forward would give. It is therefore not a setting and not part of a
+checkpoint: a resumed run refills it with the same values.
+
+"Changed" is read off the target's parameters themselves: every in-place write to a tensor
+(``load_state_dict``, ``copy_``, an optimiser step) bumps its autograd version counter, so a clone
+(``sync_target``), a best-target reuse (``BestTargetReuse.observe``) or a checkpoint load empties
+the cache without any caller having to remember to.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def weights_version(net: nn.Module) -> tuple[int, ...]:
+    """Where ``net``'s parameters and buffers live and their autograd version counters: any
+    in-place write to any of them (``Tensor._version``, the counter autograd itself relies on to
+    detect in-place changes), or a tensor swapped for another, changes this tuple."""
+    return tuple(x for t in (*net.parameters(), *net.buffers()) for x in (t.data_ptr(), t._version))
+
+
+class TargetValueCache:
+    """Q-hat(s', .) per transition number, valid while the target network's weights are unchanged.
+
+    Args:
+        capacity: entries kept, at least the replay memory's capacity: entry ``n % capacity``
+            holds transition number ``n`` (``Batch.transition_ids``), and the transitions alive
+            in a memory of that capacity have distinct entries.
+        num_actions: Q-values per state (paper: 4).
+    """
+
+    def __init__(self, capacity: int, num_actions: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self._ids = np.full(self.capacity, -1, dtype=np.int64)
+        self._values = np.zeros((self.capacity, num_actions), dtype=np.float32)
+        self._version: tuple[int, ...] | None = None
+        self._shadow: nn.Module | None = None  # bf16 copy of the target, see _forward
+        self.hits = 0  #: values served from the cache since construction
+        self.misses = 0  #: values that needed a forward
+
+    def target_q(self, target: nn.Module, next_obs: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
+        """Q-hat(s', .) ``(B, num_actions)`` float32 for a minibatch, forwarding only the misses.
+
+        Args:
+            target: the target network Q-hat.
+            next_obs: ``(B, stack, H, W)`` next states on the target's device.
+            ids: ``(B,)`` int64 transition numbers of those next states (``Batch.transition_ids``).
+        """
+        version = weights_version(target)
+        if version != self._version:
+            self._ids.fill(-1)
+            self._version = version
+            self._shadow = None
+        ids = np.asarray(ids, dtype=np.int64)
+        slots = ids % self.capacity
+        miss = self._ids[slots] != ids
+        n_miss = int(miss.sum())
+        if n_miss:
+            rows = torch.from_numpy(np.flatnonzero(miss)).to(next_obs.device)
+            fresh = self._forward(target, next_obs.index_select(0, rows))
+            # A transition drawn twice in one batch is forwarded twice and stored twice, the same.
+            self._values[slots[miss]] = fresh
+            self._ids[slots[miss]] = ids[miss]
+        self.hits += len(ids) - n_miss
+        self.misses += n_miss
+        return torch.from_numpy(self._values[slots]).to(next_obs.device)
+
+    def _forward(self, target: nn.Module, states: torch.Tensor) -> np.ndarray:
+        # The CPU fast path computes in bf16 under autocast, which casts every weight to bf16 on
+        # every call. The target's weights stay put for a whole target period, so cast them once:
+        # a bf16 copy of the network gives the same bits without the casts.
+        if getattr(target, "precision", None) == "bf16" and states.device.type == "cpu":
+            if self._shadow is None:
+                self._shadow = copy.deepcopy(target).to(torch.bfloat16)
+            target = self._shadow
+        return target(states).float().cpu().numpy()

@@ -1,0 +1,140 @@
+"""The fast path's C++ kernels give the plain operators' numbers bit for bit, and without them the
+same numbers come from the plain operators."""
+
+import warnings
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from dqnrobot.agent import fused
+
+CL = torch.channels_last
+
+pytestmark = pytest.mark.skipif(
+    not fused.available(), reason="the C++ kernels could not be built on this machine"
+)
+
+
+def _reference_pool_relu(x: torch.Tensor) -> torch.Tensor:
+    return torch.relu(F.max_pool2d(x, 2))
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+@pytest.mark.parametrize("shape", [(32, 32, 23, 43), (32, 32, 4, 14), (3, 5, 7, 9), (1, 1, 2, 2)])
+def test_pool_relu_forward_and_backward_match_aten_bit_for_bit(
+    dtype: torch.dtype, shape: tuple[int, ...]
+) -> None:
+    g = torch.Generator().manual_seed(sum(shape))
+    x = torch.randn(shape, generator=g)
+    # Small integers in every other channel: ties inside windows (the first maximum must take the
+    # gradient) and exact zeros (relu'(0) = 0).
+    x[:, ::2] = torch.randint(-2, 3, x[:, ::2].shape, generator=g).float()
+    x = x.to(dtype).contiguous(memory_format=CL)
+    a = x.clone().requires_grad_(True)
+    b = x.clone().requires_grad_(True)
+    ya, yb = fused.pool_relu(a), _reference_pool_relu(b)
+    assert ya.shape == yb.shape == (shape[0], shape[1], shape[2] // 2, shape[3] // 2)
+    assert torch.equal(ya, yb)
+    assert ya.is_contiguous(memory_format=CL)
+    grad = torch.randn(ya.shape, generator=g).to(dtype).contiguous(memory_format=CL)
+    ya.backward(grad)
+    yb.backward(grad)
+    assert torch.equal(a.grad, b.grad)
+    assert (a.grad != 0).sum() > 0  # something flowed back
+
+
+def test_pool_relu_passes_nan_on_like_aten() -> None:
+    x = torch.tensor([[[[1.0, float("nan")], [3.0, -1.0]]]]).contiguous(memory_format=CL)
+    assert torch.isnan(fused.pool_relu(x)).all() and torch.isnan(_reference_pool_relu(x)).all()
+
+
+def test_pool_relu_without_grad_keeps_no_argmax() -> None:
+    x = torch.randn(2, 4, 6, 6).contiguous(memory_format=CL)
+    with torch.no_grad():
+        y = fused.pool_relu(x)
+    assert y.grad_fn is None and torch.equal(y, _reference_pool_relu(x))
+
+
+def test_pool_relu_hands_other_layouts_to_aten() -> None:
+    x = torch.randn(2, 4, 6, 6)  # NCHW: not the kernel's layout
+    assert torch.equal(fused.pool_relu(x), _reference_pool_relu(x))
+    assert fused.pool_relu(x.double()).dtype == torch.float64
+
+
+def _first_conv_grads(use_kernel: bool, pixels: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    torch.manual_seed(0)
+    w = (torch.randn(32, 2, 8, 8) * 0.05).contiguous(memory_format=CL).requires_grad_(True)
+    b = (torch.randn(32) * 0.1).requires_grad_(True)
+    x = (pixels.to(torch.bfloat16) * (1.0 / 255.0)).contiguous(memory_format=CL)
+    wb, bb = w.to(torch.bfloat16), b.to(torch.bfloat16)
+    y = fused.first_conv(x, wb, bb, pixels, 1.0 / 255.0) if use_kernel else F.conv2d(x, wb, bb)
+    grad = torch.randn(y.shape, generator=torch.Generator().manual_seed(1)).to(torch.bfloat16)
+    y.backward(grad.contiguous(memory_format=CL))
+    return y.detach(), w.grad, b.grad
+
+
+def test_first_conv_weight_gradient_over_unfolded_rows_is_the_same_bits() -> None:
+    pixels = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
+    y_k, gw_k, gb_k = _first_conv_grads(True, pixels)
+    y_r, gw_r, gb_r = _first_conv_grads(False, pixels)
+    assert torch.equal(y_k, y_r)
+    assert gw_k.shape == (32, 2, 8, 8) and gw_k.dtype == torch.float32
+    assert torch.equal(gw_k, gw_r) and torch.equal(gb_k, gb_r)
+    assert gw_k.abs().max() > 0
+
+
+def test_unfold_rows_holds_the_scaled_pixels() -> None:
+    pixels = torch.randint(0, 256, (3, 2, 5, 11), dtype=torch.uint8)
+    rows = fused._module.unfold_rows(pixels, fused._pixel_table(1.0 / 255.0), 4)
+    assert rows.shape == (3, 8, 5, 8) and rows.is_contiguous(memory_format=CL)
+    scaled = pixels.to(torch.bfloat16) * (1.0 / 255.0)
+    for c in range(2):
+        for j in range(4):
+            assert torch.equal(rows[:, c * 4 + j], scaled[:, c, :, j : j + 8])
+
+
+def test_without_kernels_the_network_gives_the_same_numbers(monkeypatch) -> None:
+    from dqnrobot.agent.network import QNetwork
+
+    torch.manual_seed(0)
+    net = QNetwork(precision="bf16")
+    x = torch.randint(0, 256, (8, 2, 30, 50), dtype=torch.uint8)
+    q_fast = net(x)
+    q_fast.sum().backward()
+    grads_fast = [p.grad.clone() for p in net.parameters()]
+    net.zero_grad()
+    monkeypatch.setattr(fused, "ENABLED", False)
+    assert not fused.available()
+    q_plain = net(x)
+    q_plain.sum().backward()
+    assert torch.equal(q_fast, q_plain)
+    for a, b in zip(grads_fast, (p.grad for p in net.parameters()), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_failed_build_warns_once_and_falls_back(monkeypatch) -> None:
+    import torch.utils.cpp_extension as ext
+
+    def broken(**kwargs):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(ext, "load", broken)
+    monkeypatch.setattr(fused, "_module", None)
+    monkeypatch.setattr(fused, "_tried", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert not fused.available()
+        assert not fused.available()  # tried once only
+    assert len(caught) == 1 and "no compiler here" in str(caught[0].message)
+    x = torch.randn(2, 3, 4, 4).contiguous(memory_format=CL)
+    assert torch.equal(fused.pool_relu(x), _reference_pool_relu(x))
+
+
+def test_scale_pixels_is_the_three_operator_conversion() -> None:
+    pixels = torch.randint(0, 256, (4, 2, 30, 50), dtype=torch.uint8)
+    pixels[0, 0, 0, :3] = torch.tensor([0, 255, 128], dtype=torch.uint8)
+    got = fused.scale_pixels(pixels, 1.0 / 255.0)
+    want = (pixels.to(torch.bfloat16) * (1.0 / 255.0)).contiguous(memory_format=CL)
+    assert torch.equal(got, want) and got.stride() == want.stride()
+    assert got[0, 0, 0, 1].item() == 1.0

@@ -1,0 +1,125 @@
+"""The target-value cache changes no number and never serves a value of another target network."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dqnrobot.agent.learner import DQNLearner
+from dqnrobot.agent.network import QNetwork
+from dqnrobot.agent.replay import ReplayMemory
+from dqnrobot.agent.target_cache import TargetValueCache, weights_version
+from dqnrobot.agent.variants import BestTargetReuse
+from dqnrobot.config import experiments_dir, load_config
+
+
+@pytest.fixture(scope="module")
+def memory() -> ReplayMemory:
+    """600 transitions of random frames in episodes of 50."""
+    rng = np.random.default_rng(0)
+    mem = ReplayMemory(1000, seed=0)
+    obs = rng.integers(0, 256, (2, 30, 50), dtype=np.uint8)
+    for t in range(600):
+        nxt = np.stack([obs[1], rng.integers(0, 256, (30, 50), dtype=np.uint8)])
+        end = (t + 1) % 50 == 0
+        mem.add(obs, int(rng.integers(4)), float(rng.normal()), nxt, end and t % 100 == 49, end)
+        obs = rng.integers(0, 256, (2, 30, 50), dtype=np.uint8) if end else nxt
+    return mem
+
+
+def test_only_the_cpu_fast_path_caches() -> None:
+    assert DQNLearner(load_config("method-d"), seed=0).cache is not None
+    assert DQNLearner(load_config("method-d", overrides=["precision='fp32'"]), seed=0).cache is None
+
+
+def test_a_state_gets_the_same_q_values_in_any_batch() -> None:
+    # What makes caching exact on the CPU fast path: the network's output for one state does not
+    # depend on the other states of its batch. (fp32's oneDNN kernels do not promise this, and
+    # the fp32 reference learner does not cache.)
+    torch.manual_seed(0)
+    net = QNetwork(precision="bf16").requires_grad_(False)
+    x = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
+    full = net(x)
+    for rows in ([0], [3, 4, 5], list(range(7, 23)), list(range(31, -1, -2))):
+        assert torch.equal(net(x[rows]), full[rows])
+
+
+@pytest.mark.parametrize("method", ["method-d", "method-e"])  # e: Double DQN
+def test_learning_with_the_cache_is_identical_to_learning_without(memory, method: str) -> None:
+    config = load_config(method)
+    plain = DQNLearner(config, seed=0, target_cache=False)
+    cached = DQNLearner(config, seed=0)
+    assert plain.cache is None and cached.cache is not None
+    got_plain, got_cached = [], []
+    for i in range(120):
+        if i % 40 == 0:
+            plain.sync_target()
+            cached.sync_target()
+        batch = memory.sample(32)
+        got_plain.append(plain.update(batch))
+        got_cached.append(cached.update(batch))
+    assert got_plain == got_cached  # losses and max-Q, every update, bit for bit
+    for a, b in zip(plain.online.parameters(), cached.online.parameters(), strict=True):
+        assert torch.equal(a, b)
+    # 40 updates x 32 draws from 600 transitions: most values were served, not recomputed
+    assert cached.cache.hits > cached.cache.misses > 0
+
+
+def test_every_change_of_the_target_empties_the_cache(memory) -> None:
+    config = load_config(str(experiments_dir() / "paper.toml"))
+    learner = DQNLearner(config, seed=0)
+    batch = memory.sample(32)
+    ids = batch.transition_ids
+    next_obs = torch.as_tensor(batch.next_obs)
+    fresh = lambda: learner.target(next_obs).float()  # noqa: E731
+
+    def served() -> torch.Tensor:
+        return learner.cache.target_q(learner.target, next_obs, ids)
+
+    assert torch.equal(served(), fresh())
+    misses = learner.cache.misses
+    assert torch.equal(served(), fresh()) and learner.cache.misses == misses  # all hits
+
+    for _ in range(3):  # the online network moves away from the target
+        learner.update(memory.sample(32))
+    learner.sync_target()  # 1. a clone
+    assert torch.equal(served(), fresh()) and learner.cache.misses > misses
+
+    reuse = BestTargetReuse(0.3)
+    reuse.observe(100.0, learner.target)  # the best target so far is stored
+    for _ in range(3):
+        learner.update(memory.sample(32))
+    learner.sync_target()
+    before = served()
+    assert reuse.observe(1.0, learner.target)  # 2. a slump puts the best target back
+    after = served()
+    assert torch.equal(after, fresh()) and not torch.equal(before, after)
+
+    state = learner.state_dict()  # 3. a checkpoint load into another learner
+    other = DQNLearner(dataclasses.replace(config, gamma=0.5), seed=7)
+    other.cache.target_q(other.target, next_obs, ids)
+    other.load_state_dict(state)
+    assert torch.equal(other.cache.target_q(other.target, next_obs, ids), after)
+
+
+def test_weights_version_sees_in_place_writes_and_swaps() -> None:
+    net = QNetwork()
+    v0 = weights_version(net)
+    with torch.no_grad():
+        net.head[-1].bias.add_(1.0)
+    v1 = weights_version(net)
+    net.head[-1].bias.data = torch.zeros(4)
+    assert len({v0, v1, weights_version(net)}) == 3
+
+
+def test_cache_keys_on_transition_numbers_not_slots() -> None:
+    net = QNetwork(precision="bf16").requires_grad_(False)
+    cache = TargetValueCache(capacity=4, num_actions=4)
+    states = torch.randint(0, 256, (2, 2, 30, 50), dtype=torch.uint8)
+    first = cache.target_q(net, states, np.array([1, 2]))
+    # number 5 lands in the slot of number 1: a different transition, so it is forwarded
+    second = cache.target_q(net, states[[1]], np.array([5]))
+    assert cache.misses == 3 and torch.equal(second[0], first[1])
+    assert torch.equal(cache.target_q(net, states[[0]], np.array([1])), net(states[[0]]))
+    assert cache.misses == 4
