@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import os
 import platform
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -44,8 +45,10 @@ def _load() -> Any:
         try:
             from torch.utils.cpp_extension import load
 
+            name = f"dqnrobot_fast_path_{_cpu_tag()}"
+            _say_if_building(name)
             _module = load(
-                name=f"dqnrobot_fast_path_{_cpu_tag()}",
+                name=name,
                 sources=[str(_SOURCE)],
                 extra_cflags=["-O3", "-march=native"],
                 verbose=False,
@@ -59,6 +62,22 @@ def _load() -> Any:
                 stacklevel=3,
             )
     return _module
+
+
+def _say_if_building(name: str) -> None:
+    # The first build takes ~30 s with nothing on screen (a progress bar would sit at 0): say why.
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+
+        built = (Path(_get_build_directory(name, verbose=False)) / f"{name}.so").is_file()
+    except Exception:  # a private helper of torch's: if it moved, just say nothing
+        return
+    if not built:
+        print(
+            "dqnrobot: compiling the fast path's CPU kernels (once per machine, ~30 s) ...",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def _cpu_tag() -> str:
