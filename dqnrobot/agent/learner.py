@@ -65,7 +65,8 @@ class DQNLearner:
         target: the network Q-hat that gives the targets y; a frozen copy of ``online`` taken by
             ``sync_target`` (the loop calls it every C steps).
         updates: minibatch updates done so far.
-        cache: the ``TargetValueCache``, or None when built with ``target_cache=False``.
+        cache: the ``TargetValueCache``; None with ``target_cache=False``, fp32 or CUDA.
+        flat: the ``FlatParameters`` whose views ``online``'s parameters and gradients are.
     """
 
     def __init__(
@@ -168,13 +169,7 @@ class DQNLearner:
 
     # ------------------------------------------------------------------ learning
     def _batch_tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
-        obs, actions, rewards, next_obs, dones = (
-            batch.obs,
-            batch.actions,
-            batch.rewards,
-            batch.next_obs,
-            batch.dones,
-        )
+        obs, actions, rewards, next_obs, dones = batch[:5]  # transition_ids stay numpy
         if obs.ndim != 4 or obs.shape[1:] != STATE_SHAPE or next_obs.shape != obs.shape:
             raise ValueError(
                 f"batch states must be (B, {', '.join(map(str, STATE_SHAPE))}), "
