@@ -148,10 +148,15 @@ DRAWS_PER_TARGET = 32 * 5_000 / 100_000
 ROLES = ("baseline", "project", "baseline_kept_memory")
 
 
+def _update_counts(quick: bool) -> tuple[int, int, int]:
+    """(warm-up updates, timed rounds, updates per round) of the update benchmark; the warm-up
+    fills oneDNN's primitive caches and the allocator's heap."""
+    return (3, 5, 3) if quick else (10, 15, 10)
+
+
 def _update_plan(config: Config, quick: bool) -> tuple[int, int, int, Any, list[Any]]:
     """(warm-up updates, rounds, updates per round, memory, batches): the same in every worker."""
-    warm = 3 if quick else 10  # oneDNN primitive caches, allocator
-    rounds, per_round = (5, 3) if quick else (15, 10)
+    warm, rounds, per_round = _update_counts(quick)
     timed = rounds * per_round
     size = round(timed * config.batch_size / DRAWS_PER_TARGET)
     memory = _random_memory(size, size)
@@ -247,7 +252,7 @@ def _bench_updates(quick: bool) -> dict[str, Any]:
     try:
         for conn in conns.values():
             conn.recv()  # "ready": built and warmed up
-        rounds = 5 if quick else 15  # as _update_plan
+        _, rounds, _ = _update_counts(quick)
         cpu: dict[str, list[float]] = {r: [] for r in ROLES}
         wall: dict[str, list[float]] = {r: [] for r in ROLES}
         for _ in range(rounds):
