@@ -138,3 +138,16 @@ def test_scale_pixels_is_the_three_operator_conversion() -> None:
     want = (pixels.to(torch.bfloat16) * (1.0 / 255.0)).contiguous(memory_format=CL)
     assert torch.equal(got, want) and got.stride() == want.stride()
     assert got[0, 0, 0, 1].item() == 1.0
+
+
+def test_pips_ninja_is_found_without_an_activated_venv(monkeypatch) -> None:
+    import os
+    import shutil
+
+    import ninja
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)  # no ninja on PATH
+    monkeypatch.setenv("PATH", "/nowhere")
+    fused._ensure_ninja_on_path()
+    assert os.environ["PATH"].split(os.pathsep)[0] == ninja.BIN_DIR
+    assert os.path.isfile(os.path.join(ninja.BIN_DIR, "ninja"))

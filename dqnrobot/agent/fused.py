@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import os
 import platform
+import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -46,6 +47,7 @@ def _load() -> Any:
             from torch.utils.cpp_extension import load
 
             name = f"dqnrobot_fast_path_{_cpu_tag()}"
+            _ensure_ninja_on_path()
             _say_if_building(name)
             _module = load(
                 name=name,
@@ -62,6 +64,17 @@ def _load() -> Any:
                 stacklevel=3,
             )
     return _module
+
+
+def _ensure_ninja_on_path() -> None:
+    # torch runs ``ninja`` from PATH; pip's ninja (a dependency) lies in the venv's bin folder,
+    # which is not on PATH when the venv is used without being activated (.venv/bin/dqnrobot).
+    if shutil.which("ninja") is not None:
+        return
+    with contextlib.suppress(ImportError):
+        import ninja
+
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
 
 
 def _say_if_building(name: str) -> None:
