@@ -37,6 +37,13 @@ SETS = [a for s in TINY for a in ("--set", s)]
 CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
 
 
+def _run_method_d(out: Path, *extra: str):
+    """``dqnrobot run method-d --seed 0`` of the TINY protocol into ``out``, in this process."""
+    return CliRunner().invoke(
+        app, ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", *SETS, *extra]
+    )
+
+
 def _env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1"}
 
@@ -103,17 +110,12 @@ def test_a_finished_run_is_skipped_and_force_moves_it_aside(
     out = tmp_path / "results"
     _finished(out, uninterrupted)
     before = _digest(out)
-    r = CliRunner().invoke(
-        app, ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", *SETS]
-    )
+    r = _run_method_d(out)
     assert r.exit_code == 0, r.stderr
     assert "method-d seed 0: finished" in r.stderr and "skipped" in r.stderr
     assert _digest(out) == before
 
-    r = CliRunner().invoke(
-        app,
-        ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", "--force", *SETS],
-    )
+    r = _run_method_d(out, "--force")
     assert r.exit_code == 0, r.stderr
     old = [p for p in (out / "method-d").iterdir() if p.name.startswith("seed-0.old-")]
     assert len(old) == 1 and f"moved {out / 'method-d' / 'seed-0'} aside" in r.stderr
@@ -133,21 +135,7 @@ def test_a_finished_run_of_another_config_is_not_taken_for_this_one(
     out = tmp_path / "results"
     _finished(out, uninterrupted)
     before = _digest(out)
-    r = CliRunner().invoke(
-        app,
-        [
-            "run",
-            "method-d",
-            "--seed",
-            "0",
-            "--out",
-            str(out),
-            "--no-progress",
-            *SETS,
-            "--set",
-            "num_tests=5",
-        ],
-    )
+    r = _run_method_d(out, "--set", "num_tests=5")
     assert r.exit_code == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
@@ -181,9 +169,7 @@ def test_a_corrupt_checkpoint_is_an_error_naming_the_file(
         {"truncated": data[: len(data) // 2], "garbage": b"\x00junk" * 100, "empty": b""}[damage]
     )
     before = _digest(tmp_path)
-    r = CliRunner().invoke(
-        app, ["run", "method-d", "--seed", "0", "--out", str(tmp_path), "--no-progress", *SETS]
-    )
+    r = _run_method_d(tmp_path)
     assert r.exit_code == 2
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: checkpoint ")
@@ -196,21 +182,7 @@ def test_an_unfinished_run_of_another_config_is_refused(
 ) -> None:
     _unfinished(tmp_path, uninterrupted)
     before = _digest(tmp_path)
-    r = CliRunner().invoke(
-        app,
-        [
-            "run",
-            "method-d",
-            "--seed",
-            "0",
-            "--out",
-            str(tmp_path),
-            "--no-progress",
-            *SETS,
-            "--set",
-            "epsilon=0.1",
-        ],
-    )
+    r = _run_method_d(tmp_path, "--set", "epsilon=0.1")
     assert r.exit_code == 2
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
