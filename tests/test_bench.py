@@ -10,7 +10,13 @@ import pytest
 import torch
 
 from dqnrobot.agent.learner import DQNLearner
-from dqnrobot.bench.train import BaselineUpdate, _random_memory, bench_train
+from dqnrobot.bench.train import (
+    DRAWS_PER_TARGET,
+    BaselineUpdate,
+    _random_memory,
+    _update_counts,
+    bench_train,
+)
 from dqnrobot.config import experiments_dir, load_config
 
 KEYS = {
@@ -55,9 +61,12 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     assert out["act_ms"] < out["update_ms"]
     # one learning step is at least an update: steps/s cannot beat 1000 / update_ms by much
     assert out["train_steps_per_s"] < 1.5 * 1000 / out["update_ms"]
-    # drawn at the paper's 1.6 draws per transition per target, the cache serves about half
-    # (1 - (1 - e^-1.6) / 1.6 = 0.50), not every value
-    assert 0.3 < out["target_cache_hit_rate"] < 0.7
+    # Every round is one target's life: its first minibatch misses and fills the whole memory,
+    # which holds as many transitions as the round draws / 1.6 (the paper's full memory over C
+    # steps): 20 target forwards per update, as in a paper run, and the other minibatches hit.
+    _, _, per_round = _update_counts(quick=True)
+    assert out["target_forwards_per_update"] == pytest.approx(32 / DRAWS_PER_TARGET, rel=0.05)
+    assert out["target_cache_hit_rate"] == pytest.approx(1 - 1 / per_round)
     assert isinstance(out["fused_kernels"], bool)
 
 

@@ -226,3 +226,18 @@ def test_transition_ids_name_each_transition_for_its_whole_life() -> None:
     again.load_state_dict(torch.load(buf, weights_only=True))
     b1, b2 = mem.sample(8), again.sample(8)
     np.testing.assert_array_equal(b1.transition_ids, b2.transition_ids)
+
+
+def test_next_states_by_number_are_those_the_transitions_were_added_with() -> None:
+    mem = ReplayMemory(9, seed=1)
+    added = fill(mem, [(5, "terminated"), (9, "truncated"), (4, "terminated"), (8, "open")])
+    ids = mem.transition_ids()
+    assert ids.tolist() == list(range(len(added) - len(mem), len(added)))
+    got = mem.next_states(ids[::-1])
+    assert [codes(s) for s in got] == [codes(added[n][3]) for n in ids[::-1]]
+    for b in (mem.sample(8) for _ in range(5)):
+        np.testing.assert_array_equal(mem.next_states(b.transition_ids), b.next_obs)
+    with pytest.raises(IndexError, match="transition numbers"):
+        mem.next_states(np.array([ids[0] - 1]))  # evicted
+    with pytest.raises(IndexError, match="transition numbers"):
+        mem.next_states(np.array([len(added)]))  # not added yet

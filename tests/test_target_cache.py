@@ -9,7 +9,7 @@ import torch
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.agent.network import QNetwork
 from dqnrobot.agent.replay import ReplayMemory
-from dqnrobot.agent.target_cache import TargetValueCache, weights_version
+from dqnrobot.agent.target_cache import FILL_CHUNK, TargetValueCache, weights_version
 from dqnrobot.agent.variants import BestTargetReuse
 from dqnrobot.config import experiments_dir, load_config
 
@@ -45,8 +45,24 @@ def test_a_state_gets_the_same_q_values_in_any_batch() -> None:
         assert torch.equal(net(x[rows]), full[rows])
 
 
-@pytest.mark.parametrize("method", ["method-d", "method-e"])  # e: Double DQN
-def test_learning_with_the_cache_is_identical_to_learning_without(memory, method: str) -> None:
+def test_a_state_gets_the_same_q_values_in_a_fill_chunk_as_alone() -> None:
+    # The cache fills itself in chunks of FILL_CHUNK states through the bf16 copy of the target
+    # and serves those values to minibatches: chunk and minibatch must agree to the bit.
+    torch.manual_seed(1)
+    shadow = QNetwork(precision="bf16").to(torch.bfloat16).requires_grad_(False)
+    x = torch.randint(0, 256, (FILL_CHUNK, 2, 30, 50), dtype=torch.uint8)
+    chunk = shadow(x)
+    for rows in ([5], list(range(16)), list(range(FILL_CHUNK - 1, 0, -4)), list(range(32, 64))):
+        assert torch.equal(shadow(x[rows]), chunk[rows])
+
+
+@pytest.mark.parametrize(
+    "method, with_memory",
+    [("method-d", False), ("method-e", False), ("method-d", True), ("method-e", True)],
+)  # e: Double DQN; with_memory: the cache fills itself from the replay memory
+def test_learning_with_the_cache_is_identical_to_learning_without(
+    memory, method: str, with_memory: bool
+) -> None:
     config = load_config(method)
     plain = DQNLearner(config, seed=0, target_cache=False)
     cached = DQNLearner(config, seed=0)
@@ -58,12 +74,53 @@ def test_learning_with_the_cache_is_identical_to_learning_without(memory, method
             cached.sync_target()
         batch = memory.sample(32)
         got_plain.append(plain.update(batch))
-        got_cached.append(cached.update(batch))
+        got_cached.append(cached.update(batch, memory if with_memory else None))
     assert got_plain == got_cached  # losses and max-Q, every update, bit for bit
     for a, b in zip(plain.online.parameters(), cached.online.parameters(), strict=True):
         assert torch.equal(a, b)
     # 40 updates x 32 draws from 600 transitions: most values were served, not recomputed
     assert cached.cache.hits > cached.cache.misses > 0
+    if with_memory:  # each target's first minibatch misses and fills all 600, nothing else
+        assert cached.cache.misses == 3 * 32 and cached.cache.forwarded == 3 * len(memory)
+    else:
+        assert cached.cache.forwarded == cached.cache.misses
+
+
+def test_a_fill_forwards_only_what_the_cache_lacks() -> None:
+    rng = np.random.default_rng(2)
+    mem = ReplayMemory(300, seed=0)
+    net = QNetwork(precision="bf16").requires_grad_(False)
+    cache = TargetValueCache(capacity=300, num_actions=4)
+
+    obs = rng.integers(0, 256, (2, 30, 50), dtype=np.uint8)
+
+    def add(n: int) -> None:  # one endless episode: one new frame a transition
+        nonlocal obs
+        for _ in range(n):
+            nxt = np.stack([obs[1], rng.integers(0, 256, (30, 50), dtype=np.uint8)])
+            mem.add(obs, 0, 0.0, nxt, False, False)
+            obs = nxt
+
+    def ask(batch) -> torch.Tensor:
+        return cache.target_q(net, torch.as_tensor(batch.next_obs), batch.transition_ids, mem)
+
+    add(200)
+    b = mem.sample(32)
+    assert torch.equal(ask(b), net(torch.as_tensor(b.next_obs)).float())
+    assert cache.forwarded == 200  # the whole memory, in chunks of 128 and 72
+    add(150)  # 50 evicted, 150 new
+    assert cache.forwarded == 200
+    newest = mem.transition(-1)
+    assert torch.equal(ask(newest), net(torch.as_tensor(newest.next_obs)).float())
+    assert cache.forwarded == 350  # only the 150 new ones
+    old = mem.transition(0)
+    ask(old)
+    assert cache.forwarded == 350 and cache.misses == 32 + 1  # a hit: filled before
+
+    with pytest.raises(ValueError, match="needs a cache of at least"):
+        TargetValueCache(capacity=100, num_actions=4).target_q(
+            net, torch.as_tensor(b.next_obs), b.transition_ids, mem
+        )
 
 
 def test_every_change_of_the_target_empties_the_cache(memory) -> None:

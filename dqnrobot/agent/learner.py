@@ -23,7 +23,7 @@ from torch import nn
 
 from dqnrobot.agent.flat_params import FlatParameters
 from dqnrobot.agent.network import PRECISIONS, QNetwork
-from dqnrobot.agent.replay import Batch
+from dqnrobot.agent.replay import Batch, ReplayMemory
 from dqnrobot.agent.target_cache import TargetValueCache
 from dqnrobot.config import Config
 from dqnrobot.errors import DqnRobotError
@@ -197,14 +197,16 @@ class DQNLearner:
         next_obs: torch.Tensor,
         dones: torch.Tensor,
         ids: np.ndarray | None = None,
+        memory: ReplayMemory | None = None,
     ) -> torch.Tensor:
         """y = r + gamma * (1 - done) * Q-hat(s', a*), with a* = argmax Q-hat (vanilla) or
         argmax Q (Double DQN). Tensors on ``self.device``; returns float32 ``(B,)``.
 
         ``ids`` (``Batch.transition_ids``) lets the target-value cache serve the Q-hat(s', .)
-        it already has; without them every next state is forwarded."""
+        it already has; without them every next state is forwarded. ``memory``, the replay memory
+        the minibatch came from, lets it fill the values of the whole memory at once."""
         if self.cache is not None and ids is not None:
-            next_q_target = self.cache.target_q(self.target, next_obs, ids)
+            next_q_target = self.cache.target_q(self.target, next_obs, ids, memory)
         else:
             next_q_target = self.target(next_obs).float()
         if self.double_dqn:
@@ -222,9 +224,10 @@ class DQNLearner:
         next_obs: torch.Tensor,
         dones: torch.Tensor,
         ids: np.ndarray | None = None,
+        memory: ReplayMemory | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The loss of one minibatch and Q(s, .) of its states (for the max-Q statistic)."""
-        y = self.td_target(rewards, next_obs, dones, ids)
+        y = self.td_target(rewards, next_obs, dones, ids, memory)
         q_all = self.online(obs).float()
         q_taken = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
         if self.loss_name == "mse":
@@ -235,18 +238,22 @@ class DQNLearner:
             loss = F.smooth_l1_loss(q_taken, y, beta=1.0)
         return loss, q_all
 
-    def update(self, batch: Batch) -> tuple[float, float]:
+    def update(self, batch: Batch, memory: ReplayMemory | None = None) -> tuple[float, float]:
         """One RMSProp step on one minibatch (Fig. 2: one per action step after the warm-up).
 
         Args:
             batch: a ``Batch`` from ``ReplayMemory.sample`` (``dones`` = terminated only).
+            memory: the ``ReplayMemory`` that ``batch`` was drawn from. Optional; with it the
+                target-value cache computes Q-hat(s', .) for the whole memory in large chunks,
+                which is cheaper per state than the minibatch's own misses (the same numbers).
 
         Returns:
             ``(loss, mean_max_q)``: the minibatch loss before the step, and the mean over the
             batch of max_a Q(s_j, a) of the online network (the usual DQN health signal).
         """
         obs, actions, rewards, next_obs, dones = self._batch_tensors(batch)
-        loss, q_all = self._loss(obs, actions, rewards, next_obs, dones, batch.transition_ids)
+        ids = batch.transition_ids
+        loss, q_all = self._loss(obs, actions, rewards, next_obs, dones, ids, memory)
         self.flat.zero_grad()
         loss.backward()
         self.flat.check()

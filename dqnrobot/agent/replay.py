@@ -242,6 +242,26 @@ class ReplayMemory:
             transition_ids=np.array([self._added - self._size + i % self._size], dtype=np.int64),
         )
 
+    def transition_ids(self) -> np.ndarray:
+        """``(len,)`` int64 numbers of the stored transitions, oldest first, as
+        ``Batch.transition_ids`` names them."""
+        return np.arange(self._added - self._size, self._added, dtype=np.int64)
+
+    def next_states(self, ids: np.ndarray) -> np.ndarray:
+        """``(len(ids), stack, H, W)`` uint8 next states s_{j+1} of stored transitions, by number.
+
+        Raises:
+            IndexError: a number that is not a stored transition's (evicted or not yet added).
+        """
+        ages = np.asarray(ids, dtype=np.int64) - (self._added - self._size)
+        if ages.size and (ages.min() < 0 or ages.max() >= self._size):
+            raise IndexError(
+                f"transition numbers must be in [{self._added - self._size}, {self._added}), "
+                f"got {int(np.min(ids))}..{int(np.max(ids))}"
+            )
+        slots = (self._start + ages) % self.capacity
+        return self._frames[self._ids[slots, 1:] % self.frame_capacity]
+
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue identically: torch tensors and plain Python values only

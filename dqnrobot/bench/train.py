@@ -140,7 +140,8 @@ def _interleaved(
 
 #: How many times the paper's run draws each transition while one target network lasts, with a
 #: full memory: batch 32 x C 5,000 / capacity 100,000. The update benchmark keeps this ratio, so
-#: the target-value cache (agent/target_cache.py) saves there what it saves in a real run.
+#: the target-value cache (agent/target_cache.py) saves there what it saves in a real run, and
+#: its fills forward as many states per update (memory / C = 20) as they do there.
 DRAWS_PER_TARGET = 32 * 5_000 / 100_000
 
 
@@ -150,15 +151,17 @@ ROLES = ("baseline", "project", "baseline_kept_memory")
 
 def _update_counts(quick: bool) -> tuple[int, int, int]:
     """(warm-up updates, timed rounds, updates per round) of the update benchmark; the warm-up
-    fills oneDNN's primitive caches and the allocator's heap."""
-    return (3, 5, 3) if quick else (10, 15, 10)
+    fills oneDNN's primitive caches and the allocator's heap. A round is one target period."""
+    return (4, 5, 4) if quick else (16, 12, 16)
 
 
 def _update_plan(config: Config, quick: bool) -> tuple[int, int, int, Any, list[Any]]:
-    """(warm-up updates, rounds, updates per round, memory, batches): the same in every worker."""
+    """(warm-up updates, rounds, updates per round, memory, batches): the same in every worker.
+    The memory is sized so that one round, one target period, draws each of its transitions
+    ``DRAWS_PER_TARGET`` times on average."""
     warm, rounds, per_round = _update_counts(quick)
     timed = rounds * per_round
-    size = round(timed * config.batch_size / DRAWS_PER_TARGET)
+    size = round(per_round * config.batch_size / DRAWS_PER_TARGET)
     memory = _random_memory(size, size)
     batches = [memory.sample(config.batch_size) for _ in range(warm + timed)]
     return warm, rounds, per_round, memory, batches
@@ -183,10 +186,13 @@ def _update_worker(conn: Any, role: str, quick: bool) -> None:
         learner = DQNLearner(config, seed=0)
 
         def step() -> None:
-            if learner.updates == warm:  # a new target: the cache starts empty, as after a clone
+            if learner.updates == warm:
+                learner.cache.hits = learner.cache.misses = learner.cache.forwarded = 0
+            if learner.updates % per_round == 0:
+                # Each round is one target's life: a clone empties the cache, and the round's
+                # first update pays for the fill of the whole memory, as after a clone in a run.
                 learner.sync_target()
-                learner.cache.hits = learner.cache.misses = 0
-            learner.update(next(it))
+            learner.update(next(it), memory)
     else:
         baseline = BaselineUpdate(config, seed=0)
 
@@ -208,13 +214,13 @@ def _update_worker(conn: Any, role: str, quick: bool) -> None:
                 )
             )
         elif msg == "extras":
-            conn.send(_project_extras(learner, memory, batches[0].obs[0], config, quick))
+            conn.send(_project_extras(learner, memory, batches[0].obs[0], config, quick, warm))
 
 
 def _project_extras(
-    learner: Any, memory: Any, obs: np.ndarray, config: Config, quick: bool
+    learner: Any, memory: Any, obs: np.ndarray, config: Config, quick: bool, warm: int
 ) -> dict[str, Any]:
-    """Act and sample times, and the cache's hit rate over the timed updates."""
+    """Act and sample times, and what the target-value cache did over the timed updates."""
     from dqnrobot.agent import fused
 
     rng = np.random.default_rng(0)
@@ -224,6 +230,7 @@ def _project_extras(
     cache = learner.cache
     return {
         "target_cache_hit_rate": cache.hits / max(1, cache.hits + cache.misses),
+        "target_forwards_per_update": cache.forwarded / max(1, learner.updates - warm),
         "fused_kernels": fused.available(),
         "act_ms": act["act"][0],
         "sample_ms": sample["sample"][0],
@@ -231,14 +238,15 @@ def _project_extras(
 
 
 def _bench_updates(quick: bool) -> dict[str, Any]:
-    """Baseline vs ``DQNLearner.update`` on the same fresh minibatches of one target period.
+    """Baseline vs ``DQNLearner.update`` on the same fresh minibatches.
 
     Each side runs in its own process (``_update_worker``), and the rounds alternate between them,
     so a busy moment of this shared machine hits all alike. The baseline's process is a plain
-    script's; the project's sets the allocator as training does. The timed updates are exactly
-    one target network's life (a sync right before them), drawn from a memory sized so that each
-    transition is drawn ``DRAWS_PER_TARGET`` times on average, as in a paper run with a full
-    memory: the target-value cache then hits as often as it does there (~50 %), not more."""
+    script's; the project's sets the allocator as training does. Each round of the project's
+    updates is one target network's whole life (a sync right before it), drawn from a memory
+    sized so that each transition is drawn ``DRAWS_PER_TARGET`` times a round, as in a paper run
+    with a full memory: the round's first update pays for the cache's fill of the whole memory
+    (memory / C = 20 target forwards an update, as there), and the median round includes it."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
@@ -311,7 +319,8 @@ def _bench_train_loop(config: Config, quick: bool) -> dict[str, Any]:
     warmup = 300 if quick else 1_000
     learning = 300 if quick else 2_000
     # Clone the target as often, relative to this short run's memory (~warmup + learning / 2
-    # transitions on average), as the paper does with a full one: the cache hits as often.
+    # transitions on average), as the paper does with a full one: the cache's fills forward as
+    # many states per step (memory / C).
     clone_every = max(1, round(DRAWS_PER_TARGET * (warmup + learning / 2) / config.batch_size))
     cfg = load_config(
         "method-d",  # the heaviest method: Profit Sharing and best-target reuse on
@@ -411,7 +420,8 @@ def _table(out: dict[str, Any]) -> str:
         ("update_speedup", "baseline / update  (target >= 5)", "{:.2f}"),
         ("baseline_kept_memory_update_ms", "  baseline, allocator set as training", "{:.2f}"),
         ("update_speedup_same_allocator", "  that / update", "{:.2f}"),
-        ("target_cache_hit_rate", "  target values served by the cache", "{:.2f}"),
+        ("target_cache_hit_rate", "  minibatch target values found cached", "{:.2f}"),
+        ("target_forwards_per_update", "  target forwards / update (fills)", "{:.1f}"),
         ("act_ms", "DQNLearner.act, greedy", "{:.3f}"),
         ("sample_ms", "ReplayMemory.sample(32)", "{:.3f}"),
         ("env_steps_per_s", "make_env steps / s  (target >= 2000)", "{:.0f}"),

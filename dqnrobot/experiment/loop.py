@@ -211,7 +211,7 @@ def train_seed(
             # Profit Sharing may still hold the last few transitions back, so the memory can be
             # a little short of a minibatch right after a warm-up as small as the batch.
             if step > config.warmup_steps and len(memory) >= config.batch_size:
-                loss, max_q = learner.update(memory.sample(config.batch_size))
+                loss, max_q = learner.update(memory.sample(config.batch_size), memory)
                 ep_loss += float(loss)
                 ep_maxq += float(max_q)
                 ep_updates += 1
