@@ -151,3 +151,68 @@ def test_pips_ninja_is_found_without_an_activated_venv(monkeypatch) -> None:
     fused._ensure_ninja_on_path()
     assert os.environ["PATH"].split(os.pathsep)[0] == ninja.BIN_DIR
     assert os.path.isfile(os.path.join(ninja.BIN_DIR, "ninja"))
+
+
+# ---------------------------------------------------------------------------- first layer (AMX)
+amx_only = pytest.mark.skipif(
+    not fused.amx_available(), reason="no AMX-BF16 here: first_layer takes first_conv + pool_relu"
+)
+
+
+def _first_layer(pixels: torch.Tensor, w: torch.Tensor, b: torch.Tensor, amx: bool, monkeypatch):
+    """first_layer's output and its weight and bias gradients, with or without the AMX kernel."""
+    monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+    w = w.clone().requires_grad_(True)
+    b = b.clone().requires_grad_(True)
+    y = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1.0 / 255.0)
+    grad = torch.randn(y.shape, generator=torch.Generator().manual_seed(2)) * 0.01
+    y.backward(grad.to(torch.bfloat16).contiguous(memory_format=CL))
+    return y.detach(), w.grad, b.grad
+
+
+@amx_only
+@pytest.mark.parametrize("batch", [1, 7, 32, 128])
+@pytest.mark.parametrize("weight_scale", [1.0, 10.0])
+def test_first_layer_in_one_amx_pass_is_the_same_bits(
+    batch: int, weight_scale: float, monkeypatch
+) -> None:
+    from dqnrobot.agent.network import QNetwork
+
+    torch.manual_seed(batch)
+    conv1 = QNetwork(precision="bf16").features[0]
+    w, b = conv1.weight.detach() * weight_scale, conv1.bias.detach() * weight_scale
+    g = torch.Generator().manual_seed(batch)
+    pixels = torch.randint(0, 256, (batch, 2, 30, 50), dtype=torch.uint8, generator=g)
+    pixels[0, 0, :8].view(-1)[:256] = torch.arange(256, dtype=torch.uint8)  # every pixel value
+    y_amx, gw_amx, gb_amx = _first_layer(pixels, w, b, True, monkeypatch)
+    y_ref, gw_ref, gb_ref = _first_layer(pixels, w, b, False, monkeypatch)
+    assert y_amx.shape == (batch, 32, 11, 21) and y_amx.is_contiguous(memory_format=CL)
+    assert torch.equal(y_amx.view(torch.int16), y_ref.view(torch.int16))  # the bits, -0 too
+    assert torch.equal(gw_amx, gw_ref) and torch.equal(gb_amx, gb_ref)
+    assert (y_amx > 0).float().mean() > 0.2 and gw_amx.abs().max() > 0
+
+
+@amx_only
+def test_first_layer_in_one_amx_pass_follows_the_nan_rules(monkeypatch) -> None:
+    w = torch.randn(32, 2, 8, 8, generator=torch.Generator().manual_seed(3)) * 0.05
+    w[3, 1, 2, 5], w[7, 0, 0, 0] = float("inf"), float("nan")
+    b = torch.zeros(32)
+    pixels = torch.randint(0, 256, (4, 2, 30, 50), dtype=torch.uint8)
+    with torch.no_grad():
+        monkeypatch.setattr(fused, "AMX_ENABLED", True)
+        got = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
+        monkeypatch.setattr(fused, "AMX_ENABLED", False)
+        want = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
+    assert got.grad_fn is None
+    nan = want.isnan()
+    assert nan[:, 7].all() and torch.equal(got.isnan(), nan)  # NaN payloads may differ
+    assert torch.equal(got[~nan], want[~nan]) and got[:, 3].isinf().any()
+
+
+def test_first_layer_of_other_shapes_is_first_conv_and_pool_relu() -> None:
+    pixels = torch.randint(0, 256, (2, 2, 20, 40), dtype=torch.uint8)  # not the kernel's geometry
+    w = (torch.randn(32, 2, 8, 8) * 0.05).to(torch.bfloat16)
+    b = torch.zeros(32, dtype=torch.bfloat16)
+    x = (pixels.to(torch.bfloat16) * (1 / 255)).contiguous(memory_format=CL)
+    want = _reference_pool_relu(F.conv2d(x, w, b))
+    assert torch.equal(fused.first_layer(pixels, w, b, 1 / 255), want)

@@ -1,16 +1,21 @@
-"""Two CPU shortcuts of the fast path (``precision = "bf16"``), each with the same numbers as the
+"""CPU shortcuts of the fast path (``precision = "bf16"``), each with the same numbers as the
 plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
 
     pool_relu(x)                 relu(max_pool2d(x, 2)) in one pass, forward and backward
     first_conv(x, w, b, pixels)  conv2d(x, w, b) whose weight gradient is taken over row-unfolded
                                  uint8 ``pixels`` (an 8x1 convolution over 16 channels, which
                                  oneDNN runs 2x faster than the 8x8 one over 2 channels)
+    first_layer(pixels, w, b)    pool_relu(first_conv(pixels / 255, w, b)): on CPUs with AMX-BF16
+                                 one pass over the pixels that never writes the conv activation
+                                 (kernels/first_layer_amx.cpp), else the two above
 
-The kernels (kernels/fast_path.cpp) are compiled with ``torch.utils.cpp_extension`` the first
-time a process needs them (~30 s, then cached by torch under ``TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``). Where that cannot happen (no C++ compiler, a CUDA tensor, or
-``DQNROBOT_FUSED=0`` in the environment) the plain operators run instead, with one warning when a
-build failed. ``available()`` says which one this process has.
+The kernels (kernels/fast_path.cpp, kernels/first_layer_amx.cpp) are compiled with
+``torch.utils.cpp_extension`` the first time a process needs them (~40 s, then cached by torch
+under ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``). Where that cannot
+happen (no C++ compiler, a CUDA tensor, or ``DQNROBOT_FUSED=0`` in the environment) the plain
+operators run instead, with one warning when a build failed. ``available()`` says which one
+this process has; ``amx_available()`` whether the first layer runs in one AMX pass
+(``DQNROBOT_AMX=0`` switches just that off).
 """
 
 from __future__ import annotations
@@ -28,9 +33,13 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-_SOURCE = Path(__file__).with_name("kernels") / "fast_path.cpp"
+_KERNELS = Path(__file__).with_name("kernels")
+_SOURCES = [_KERNELS / "fast_path.cpp", _KERNELS / "first_layer_amx.cpp"]
 #: False: never build or use the kernels (``DQNROBOT_FUSED=0``; tests switch it to compare).
 ENABLED = os.environ.get("DQNROBOT_FUSED", "1") != "0"
+#: False: the first layer takes first_conv + pool_relu even where AMX could run it in one pass
+#: (``DQNROBOT_AMX=0``; tests switch it to compare).
+AMX_ENABLED = os.environ.get("DQNROBOT_AMX", "1") != "0"
 _module: Any = None
 _tried = False
 _CL = torch.channels_last
@@ -46,12 +55,12 @@ def _load() -> Any:
         try:
             from torch.utils.cpp_extension import load
 
-            name = f"dqnrobot_fast_path_{_cpu_tag()}"
+            name = f"dqnrobot_fast_path_{_cpu_tag()}_{_source_tag()}"
             _ensure_ninja_on_path()
             _say_if_building(name)
             _module = load(
                 name=name,
-                sources=[str(_SOURCE)],
+                sources=[str(src) for src in _SOURCES],
                 extra_cflags=["-O3", "-march=native"],
                 verbose=False,
             )
@@ -105,9 +114,24 @@ def _cpu_tag() -> str:
     return hashlib.sha1(flags.encode()).hexdigest()[:10]
 
 
+def _source_tag() -> str:
+    # A changed source gets a new build name, so the "compiling" notice shows for it too (torch
+    # would otherwise rebuild silently under the old name).
+    digest = hashlib.sha1()
+    for src in _SOURCES:
+        digest.update(src.read_bytes())
+    return digest.hexdigest()[:8]
+
+
 def available() -> bool:
     """True when this process runs ``pool_relu`` and ``first_conv`` with the compiled kernels."""
     return _load() is not None
+
+
+def amx_available() -> bool:
+    """True when ``first_layer`` runs in one AMX pass here: the kernels are built, the CPU and the
+    compiler have AMX-BF16 and the OS grants this process the tile state."""
+    return AMX_ENABLED and _load() is not None and bool(_module.first_layer_ready())
 
 
 # ---------------------------------------------------------------------------- pool + ReLU
@@ -172,28 +196,37 @@ class _FirstConv(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
         (pixels,) = ctx.saved_tensors
-        out_ch, in_ch, kh, kw = ctx.weight_shape
-        # rows[b, c * kw + j, y, x] = pixel[b, c, y, x + j] * scale: conv(rows, w_rows) with
-        # w_rows[o, c * kw + j, i, 0] = w[o, c, i, j] is the same sum as conv(x, w).
-        rows = _module.unfold_rows(pixels, _pixel_table(ctx.scale), kw)
-        shape_only = torch.empty(
-            (out_ch, in_ch * kw, kh, 1), dtype=rows.dtype, memory_format=_CL
-        )  # convolution_backward reads only the weight's shape when no input gradient is asked
-        _, grad_rows, grad_bias = torch.ops.aten.convolution_backward(
-            grad.contiguous(memory_format=_CL),
-            rows,
-            shape_only,
-            [out_ch],
-            [1, 1],
-            [0, 0],
-            [1, 1],
-            False,
-            [0, 0],
-            1,
-            [False, True, True],
-        )
-        grad_weight = grad_rows.reshape(out_ch, in_ch, kw, kh).permute(0, 1, 3, 2)
-        return None, grad_weight.contiguous(memory_format=_CL), grad_bias, None, None
+        grad_weight, grad_bias = _first_conv_weight_grad(grad, pixels, ctx.weight_shape, ctx.scale)
+        return None, grad_weight, grad_bias, None, None
+
+
+def _first_conv_weight_grad(
+    grad: torch.Tensor, pixels: torch.Tensor, weight_shape: tuple[int, ...], scale: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias gradients of ``conv2d(pixels * scale, w, b)`` for the output gradient
+    ``grad``, taken over the row-unfolded pixels."""
+    out_ch, in_ch, kh, kw = weight_shape
+    # rows[b, c * kw + j, y, x] = pixel[b, c, y, x + j] * scale: conv(rows, w_rows) with
+    # w_rows[o, c * kw + j, i, 0] = w[o, c, i, j] is the same sum as conv(x, w).
+    rows = _module.unfold_rows(pixels, _pixel_table(scale), kw)
+    shape_only = torch.empty(
+        (out_ch, in_ch * kw, kh, 1), dtype=rows.dtype, memory_format=_CL
+    )  # convolution_backward reads only the weight's shape when no input gradient is asked
+    _, grad_rows, grad_bias = torch.ops.aten.convolution_backward(
+        grad.contiguous(memory_format=_CL),
+        rows,
+        shape_only,
+        [out_ch],
+        [1, 1],
+        [0, 0],
+        [1, 1],
+        False,
+        [0, 0],
+        1,
+        [False, True, True],
+    )
+    grad_weight = grad_rows.reshape(out_ch, in_ch, kw, kh).permute(0, 1, 3, 2)
+    return grad_weight.contiguous(memory_format=_CL), grad_bias
 
 
 def first_conv(
@@ -221,6 +254,65 @@ def first_conv(
     ):
         return _FirstConv.apply(x, weight, bias, pixels, scale)
     return F.conv2d(x, weight, bias)
+
+
+# ---------------------------------------------------------------------------- first layer
+#: The first layer's geometry that the AMX kernel is written for (the paper's network).
+_AMX_INPUT = (2, 30, 50)
+_AMX_WEIGHT = (32, 2, 8, 8)
+#: The scale the AMX kernel divides the pixels by (QNetwork's 1 / 255).
+_AMX_SCALE = 1.0 / 255.0
+
+
+class _FirstLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any, pixels: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
+        want_grad = bool(ctx.needs_input_grad[1] or ctx.needs_input_grad[2])
+        y, argmax = _module.first_layer_fwd(pixels, weight, bias, want_grad)
+        if want_grad:
+            ctx.save_for_backward(pixels, argmax)
+            ctx.weight_shape = tuple(weight.shape)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        pixels, argmax = ctx.saved_tensors
+        _, _, height, width = pixels.shape
+        kh, kw = ctx.weight_shape[2:]
+        # The conv output's gradient, from the pooled one and the argmax, as _PoolReLU.backward;
+        # then the weight gradient as _FirstConv.backward: the same operators on the same bits.
+        grad_conv = _module.pool_relu_bwd(grad, argmax, height - kh + 1, width - kw + 1)
+        grad_weight, grad_bias = _first_conv_weight_grad(
+            grad_conv, pixels, ctx.weight_shape, _AMX_SCALE
+        )
+        return None, grad_weight, grad_bias
+
+
+def first_layer(
+    pixels: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, scale: float
+) -> torch.Tensor:
+    """``relu(max_pool2d(conv2d(pixels * scale, weight, bias), 2))`` of the network's input layer
+    (stride 1, no padding, bf16 channels-last out), differentiable in ``weight`` and ``bias``.
+
+    Args:
+        pixels: ``(B, C, H, W)`` uint8 frames on the CPU (or floats on the same 0..255 scale).
+        weight: ``(O, C, kh, kw)`` bf16 weights; bias ``(O,)`` bf16.
+        scale: the factor the pixels are scaled by (1 / 255).
+    """
+    if (
+        pixels.dtype == torch.uint8
+        and pixels.device.type == "cpu"
+        and tuple(pixels.shape[1:]) == _AMX_INPUT
+        and tuple(weight.shape) == _AMX_WEIGHT
+        and weight.dtype == bias.dtype == torch.bfloat16
+        and scale == _AMX_SCALE
+        and amx_available()
+    ):
+        return _FirstLayer.apply(pixels, weight, bias)
+    x = scale_pixels(pixels, scale)
+    return pool_relu(first_conv(x, weight, bias, pixels, scale))
 
 
 # ---------------------------------------------------------------------------- input

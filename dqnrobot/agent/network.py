@@ -16,9 +16,10 @@ padding, stride or input scaling; docs/choices/agent.md records what we chose an
 Two ways to compute the same function (``precision``, docs/choices/speed.md has the timings):
     "fp32"  the layers above as written: contiguous NCHW, float32 throughout (the reference).
     "bf16"  the fast path: channels-last tensors, max-pool *before* ReLU (ReLU is monotone, so
-            relu(maxpool(x)) == maxpool(relu(x))), both in one fused pass, the first conv's weight
-            gradient taken over row-unfolded pixels (agent/fused.py: two small C++ kernels, plain
-            operators with the same numbers where they cannot be built), and on the CPU
+            relu(maxpool(x)) == maxpool(relu(x))), both in one fused pass (with AMX-BF16 the
+            first conv too), the first conv's weight gradient taken over row-unfolded pixels
+            (agent/fused.py: small C++ kernels, plain operators with the same numbers where
+            they cannot be built), and on the CPU
             bf16 autocast (oneDNN runs the convolutions on the AMX / AVX-512-bf16 units); weights
             stay float32 masters, Q-values come out as float32. On a GPU it is the same layout
             and pool order in float32 (no autocast: the GPU is fast enough without it).
@@ -29,7 +30,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dqnrobot.agent.fused import first_conv, pool_relu, scale_pixels
+from dqnrobot.agent.fused import first_layer, pool_relu
 from dqnrobot.errors import DqnRobotError
 
 #: Side of the square convolution filters (§4.3: "8x8 weight filters").
@@ -129,18 +130,15 @@ class QNetwork(nn.Module):
         conv1, _, _, conv2, _, _, _ = self.features
         cpu = x.device.type == "cpu"
         dtype = torch.bfloat16 if cpu else conv1.weight.dtype
-        pixels = x
-        # uint8 0..255 is exact in bf16; one multiply by 1/255 then rounds once.
-        if cpu:
-            x = scale_pixels(x, _SCALE)
-        else:
-            x = (x.to(dtype) * _SCALE).contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu):
             if cpu:
-                # The cast autocast would make, spelled out: first_conv takes bf16 weights.
+                # The cast autocast would make, spelled out: first_layer takes bf16 weights. It
+                # scales the pixels itself (uint8 0..255 is exact in bf16; one multiply by 1/255
+                # then rounds once).
                 w, b = conv1.weight.to(torch.bfloat16), conv1.bias.to(torch.bfloat16)
-                x = pool_relu(first_conv(x, w, b, pixels, _SCALE))
+                x = first_layer(x, w, b, _SCALE)
             else:
+                x = (x.to(dtype) * _SCALE).contiguous(memory_format=torch.channels_last)
                 x = pool_relu(conv1(x))
             x = pool_relu(conv2(x))
             # flatten(1) of an NHWC tensor copies into NCHW order: the same 448 features, in the

@@ -1,5 +1,5 @@
-// The fast path's two hand-written CPU kernels (loaded by dqnrobot/agent/fused.py with
-// torch.utils.cpp_extension, compiled on first use). Both give the reference's numbers bit for bit
+// The fast path's hand-written CPU kernels (loaded by dqnrobot/agent/fused.py with
+// torch.utils.cpp_extension, compiled on first use). All give the reference's numbers bit for bit
 // (tests/test_fused.py); they only skip work and memory traffic.
 //
 // 1. pool_relu_fwd / pool_relu_bwd: fused 2x2 max-pool (stride 2, floor) + ReLU on channels-last
@@ -13,6 +13,9 @@
 // 2. unfold_rows: the first convolution's input (2 channels of uint8 pixels) unfolded along the
 //    width, so that its weight gradient can run as an 8x1 convolution over 16 channels, which
 //    oneDNN computes 2x faster than the 8x8 one over 2 channels, with the same sums.
+//
+// 3. first_layer_fwd (first_layer_amx.cpp, built into the same extension): the first convolution,
+//    its pool and its ReLU in one AMX pass, on CPUs with AMX-BF16.
 #include <torch/extension.h>
 #include <cstdint>
 #include <cstring>
@@ -165,7 +168,14 @@ torch::Tensor scale_pixels(torch::Tensor x, torch::Tensor table) {
   return out;
 }
 
+// first_layer_amx.cpp (built into the same extension)
+bool first_layer_ready();
+std::vector<torch::Tensor> first_layer_fwd(torch::Tensor pixels, torch::Tensor weight, torch::Tensor bias,
+                                           bool want_argmax);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("first_layer_ready", &first_layer_ready, "whether first_layer_fwd can run here (AMX)");
+  m.def("first_layer_fwd", &first_layer_fwd, "uint8 frames -> pool_relu(conv1) bf16 NHWC + argmax, AMX");
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
   m.def("unfold_rows", &unfold_rows, "uint8 frames -> bf16 row-unfolded NHWC conv input");
   m.def("pool_relu_fwd", &pool_relu_fwd, "relu(max_pool2d(x, 2)) and argmax bytes, NHWC");

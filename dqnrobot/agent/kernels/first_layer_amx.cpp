@@ -1,0 +1,262 @@
+// The network's first layer in one AMX pass (loaded with fast_path.cpp by dqnrobot/agent/fused.py):
+//
+//   first_layer_fwd(pixels uint8 (B, 2, 30, 50), weight bf16 (32, 2, 8, 8), bias bf16 (32,))
+//     = pool_relu_fwd(conv2d(pixels.to(bf16) * (1/255), weight, bias)), the same bits: the pooled
+//       bf16 (B, 32, 11, 21) channels-last output and the one-byte argmax of pool_relu_fwd.
+//
+// Why: the separate path writes the 2 MB (B = 32) conv activation, then reads it back to pool it;
+// an update's working set no longer fits the 2 MB L2 (docs/choices/speed.md). Here each 16 x 16 fp32
+// accumulator tile goes to a 1 KB L1 buffer and is pooled from there; the 23 x 43 activation never
+// reaches memory.
+//
+// Same bits as oneDNN's brg_conv_fwd:avx10_1_512_amx: the bf16 x bf16 products are exact in fp32,
+// so only the order of the fp32 sums matters. oneDNN runs K in the order (ky, kx, c), 16 K values
+// per tile op, and adds the bias to the finished sum; so does this kernel (32 K values per op, or
+// the bias first, differ in ~1e-5 of the outputs by one bf16 step: measured, tests/test_fused.py).
+//
+// Layout: per image, Pb[y][x] = bf16(p0[y][x] / 255) | bf16(p1[y][x] / 255) << 16 (30 x 64 uint32,
+// 7.5 KB, the 2 channels interleaved). For kernel row ky, the 16 K values (kx, c) of output (y, x)
+// are Pb[y + ky][x .. x + 7]: 32 contiguous bytes, and those of 16 consecutive output columns lie 4
+// bytes apart, so an A tile loads straight from Pb with a 4-byte stride (overlapping rows): no
+// im2col buffer. Tiles: tmm0..3 accumulate output rows y, y + 1 x 16 columns x 2 halves of 16
+// channels, tmm4/5 = A for rows y, y + 1, tmm6/7 = the weights' two 16-channel halves (VNNI pairs).
+// Column blocks 0 and 16 take 16 rows, block 32 takes 10 (a second tile config): output columns
+// 0..41 and rows 0..21 are pooled (column 42 and row 22 fall off the floor pool, as in max_pool2d).
+// A block is pooled one row per ky step of the next block, so that the pooling runs while the
+// tile unit multiplies (accumulators double-buffered in 2 x 4 KB).
+#include <torch/extension.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
+#define DQNROBOT_AMX 1
+#include <immintrin.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+#endif
+
+#ifdef DQNROBOT_AMX
+namespace {
+constexpr int C = 2, H = 30, W = 50, K = 8, O = 32, PH = 11, PW = 21;
+
+struct alignas(64) TileConfig {
+  uint8_t palette = 1, start_row = 0, reserved[14] = {};
+  uint16_t colsb[16] = {};
+  uint8_t rows[16] = {};
+};
+
+TileConfig make_config(int rows) {
+  TileConfig c;
+  for (int t = 0; t < 4; ++t) { c.rows[t] = rows; c.colsb[t] = 64; }  // fp32 accumulators
+  for (int t = 4; t < 6; ++t) { c.rows[t] = rows; c.colsb[t] = 32; }  // A: 16 bf16 K values
+  for (int t = 6; t < 8; ++t) { c.rows[t] = 8; c.colsb[t] = 64; }     // B: 8 K pairs x 16 ch
+  return c;
+}
+
+inline float bf16_to_float(uint16_t v) {
+  uint32_t u = (uint32_t)v << 16;
+  float f;
+  std::memcpy(&f, &u, 4);
+  return f;
+}
+
+inline __m512 widen(__m256i v) {
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
+}
+
+// One pooled position, 32 channels. s[k][h]: the 16 fp32 sums of window element k = dy * 2 + dx,
+// channels h * 16 .. h * 16 + 15. FINITE (all sums finite): bf16 bit patterns compared as signed
+// int16 order every value > 0 as floats do and put every value <= 0 (-0 too) below +0, where the
+// ReLU cuts it. Otherwise pool_relu_fwd's rules with NaNs (a NaN wins the window, takes no
+// gradient) are followed in floats.
+template <bool FINITE>
+inline void pool32(const float* const s[4][2], __m512 bias0, __m512 bias1, uint16_t* out, uint8_t* arg) {
+  if (FINITE) {
+    __m512i h[4];
+    for (int k = 0; k < 4; ++k)
+      h[k] = (__m512i)_mm512_cvtne2ps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][1]), bias1),
+                                          _mm512_add_ps(_mm512_load_ps(s[k][0]), bias0));
+    __m512i m = h[0];
+    __m256i which = _mm256_setzero_si256();
+    for (int k = 1; k < 4; ++k) {  // strictly greater: the first of equal maxima wins, as in ATen
+      __mmask32 g = _mm512_cmpgt_epi16_mask(h[k], m);
+      m = _mm512_max_epi16(m, h[k]);
+      which = _mm256_mask_mov_epi8(which, g, _mm256_set1_epi8(k));
+    }
+    __mmask32 pos = _mm512_cmpgt_epi16_mask(m, _mm512_setzero_si512());
+    _mm512_storeu_si512((__m512i*)out, _mm512_maskz_mov_epi16(pos, m));
+    if (arg) _mm256_storeu_si256((__m256i*)arg, _mm256_mask_mov_epi8(_mm256_set1_epi8(4), pos, which));
+  } else {
+    for (int half = 0; half < 2; ++half) {
+      const __m512 bias = half ? bias1 : bias0;
+      __m512 f[4];
+      __m256i h[4];
+      for (int k = 0; k < 4; ++k) {
+        h[k] = (__m256i)_mm512_cvtneps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][half]), bias));
+        f[k] = widen(h[k]);
+      }
+      __m512 m = f[0];
+      __m256i mh = h[0];
+      __m128i which = _mm_setzero_si128();
+      for (int k = 1; k < 4; ++k) {
+        __mmask16 g = _mm512_cmp_ps_mask(f[k], m, _CMP_GT_OQ) | _mm512_cmp_ps_mask(f[k], f[k], _CMP_UNORD_Q);
+        m = _mm512_mask_mov_ps(m, g, f[k]);
+        mh = _mm256_mask_mov_epi16(mh, g, h[k]);
+        which = _mm_mask_mov_epi8(which, g, _mm_set1_epi8(k));
+      }
+      __mmask16 pos = _mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ);
+      __mmask16 keep = pos | _mm512_cmp_ps_mask(m, m, _CMP_UNORD_Q);
+      _mm256_storeu_si256((__m256i*)(out + half * 16), _mm256_maskz_mov_epi16(keep, mh));
+      if (arg) _mm_storeu_si128((__m128i*)(arg + half * 16), _mm_mask_mov_epi8(_mm_set1_epi8(4), pos, which));
+    }
+  }
+}
+
+// Pb of one image, from its uint8 pixels: bf16(float(p) * float(1/255)), what
+// ``pixels.to(bf16) * (1/255)`` computes (tests compare all 256 values through the layer).
+inline void interleave_pixels(const uint8_t* img, uint32_t (*Pb)[64]) {
+  const __m512 scale = _mm512_set1_ps((float)(1.0 / 255.0));
+  alignas(64) static const uint16_t order[32] = {0, 16, 1, 17, 2,  18, 3,  19, 4,  20, 5,  21, 6,  22, 7,  23,
+                                                 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31};
+  const __m512i perm = _mm512_load_si512(order);
+  for (int y = 0; y < H; ++y) {
+    const uint8_t* r0 = img + y * W;
+    const uint8_t* r1 = img + (H + y) * W;
+    for (int x0 = 0; x0 < 64; x0 += 16) {  // columns 50..63 are zeros no tile row reaches
+      const __mmask16 m = x0 + 16 <= W ? 0xffff : (__mmask16)((1u << (W - x0)) - 1);
+      __m512 f0 = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(_mm_maskz_loadu_epi8(m, r0 + x0))), scale);
+      __m512 f1 = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(_mm_maskz_loadu_epi8(m, r1 + x0))), scale);
+      __m512i h = (__m512i)_mm512_cvtne2ps_pbh(f1, f0);  // lanes 0..15 channel 0, 16..31 channel 1
+      _mm512_store_si512((__m512i*)&Pb[y][x0], _mm512_permutexvar_epi16(perm, h));
+    }
+  }
+}
+
+template <bool FINITE>
+void run(const uint8_t* x, const uint16_t* Wt, const float* bias, uint16_t* out, uint8_t* arg, int64_t B) {
+  const TileConfig cfg16 = make_config(16), cfg10 = make_config(10);
+  alignas(64) uint32_t Pb[H][64];
+  alignas(64) float acc[2][4][16][16];
+  const __m512 bias0 = _mm512_loadu_ps(bias), bias1 = _mm512_loadu_ps(bias + 16);
+  int64_t pending_off = -1;
+  int pending_rows = 0, pending_buf = 0, cur = 0;
+  // Pool row i (output column x0 / 2 + i) of the previous block: row 2i + dx of tile dy * 2 + half
+  // holds window element dy * 2 + dx.
+  auto pool_row = [&](int i) {
+    float(*c)[16][16] = acc[pending_buf];
+    const float* s[4][2];
+    for (int k = 0; k < 4; ++k)
+      for (int half = 0; half < 2; ++half) s[k][half] = c[(k >> 1) * 2 + half][2 * i + (k & 1)];
+    const int64_t off = pending_off + i * O;
+    pool32<FINITE>(s, bias0, bias1, out + off, arg ? arg + off : nullptr);
+  };
+  for (int64_t b = 0; b < B; ++b) {
+    interleave_pixels(x + b * C * H * W, Pb);
+    for (int pass = 0; pass < 2; ++pass) {
+      _tile_loadconfig(pass ? &cfg10 : &cfg16);
+      for (int yp = 0; yp < PH; ++yp) {
+        const int y = 2 * yp;
+        for (int x0 = pass ? 32 : 0; x0 < (pass ? 33 : 32); x0 += 16) {
+          _tile_zero(0);
+          _tile_zero(1);
+          _tile_zero(2);
+          _tile_zero(3);
+#pragma GCC unroll 8
+          for (int ky = 0; ky < K; ++ky) {
+            _tile_loadd(4, &Pb[y + ky][x0], 4);
+            _tile_loadd(5, &Pb[y + 1 + ky][x0], 4);
+            _tile_loadd(6, Wt + (ky * 2 + 0) * 8 * 32, 64);
+            _tile_loadd(7, Wt + (ky * 2 + 1) * 8 * 32, 64);
+            _tile_dpbf16ps(0, 4, 6);
+            _tile_dpbf16ps(1, 4, 7);
+            _tile_dpbf16ps(2, 5, 6);
+            _tile_dpbf16ps(3, 5, 7);
+            if (pending_off >= 0 && ky < pending_rows) pool_row(ky);
+          }
+          _tile_stored(0, acc[cur][0], 64);
+          _tile_stored(1, acc[cur][1], 64);
+          _tile_stored(2, acc[cur][2], 64);
+          _tile_stored(3, acc[cur][3], 64);
+          pending_off = ((b * PH + yp) * PW + x0 / 2) * O;
+          pending_rows = pass ? 5 : 8;
+          pending_buf = cur;
+          cur ^= 1;
+        }
+      }
+    }
+  }
+  if (pending_off >= 0)
+    for (int i = 0; i < pending_rows; ++i) pool_row(i);
+  _tile_release();
+}
+
+bool tile_permission() {  // Linux hands out the AMX tile state only on request, once per process
+  static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
+  return ok;
+}
+}  // namespace
+#endif
+
+// True when this build has the AMX kernel and the OS lets this process use the tiles.
+bool first_layer_ready() {
+#ifdef DQNROBOT_AMX
+  return tile_permission();
+#else
+  return false;
+#endif
+}
+
+std::vector<torch::Tensor> first_layer_fwd(torch::Tensor pixels, torch::Tensor weight, torch::Tensor bias,
+                                           bool want_argmax) {
+#ifdef DQNROBOT_AMX
+  TORCH_CHECK(tile_permission(), "the OS refused this process the AMX tile state");
+  TORCH_CHECK(pixels.device().is_cpu() && pixels.scalar_type() == torch::kUInt8 && pixels.dim() == 4 &&
+                  pixels.size(1) == C && pixels.size(2) == H && pixels.size(3) == W,
+              "pixels must be a (B, 2, 30, 50) uint8 CPU tensor");
+  TORCH_CHECK(weight.scalar_type() == torch::kBFloat16 && weight.sizes() == torch::IntArrayRef({O, C, K, K}),
+              "weight must be bf16 (32, 2, 8, 8)");
+  TORCH_CHECK(bias.scalar_type() == torch::kBFloat16 && bias.numel() == O, "bias must be bf16 (32,)");
+  pixels = pixels.contiguous();
+  auto w = weight.contiguous();  // (o, c, ky, kx) in memory, whatever the caller's format
+  auto bb = bias.contiguous();
+  const uint16_t* wp = (const uint16_t*)w.data_ptr();
+  const uint16_t* bp = (const uint16_t*)bb.data_ptr();
+  alignas(64) float bias_f[O];
+  float bias_max = 0.f, weight_max = 0.f;
+  bool finite = true;
+  for (int n = 0; n < O; ++n) {
+    bias_f[n] = bf16_to_float(bp[n]);
+    finite &= std::isfinite(bias_f[n]);
+    bias_max = std::max(bias_max, std::fabs(bias_f[n]));
+  }
+  // B tiles in VNNI pairs: Wt[ky][half][p][n][e] = w[half * 16 + n][c = e][ky][kx = p], i.e. the
+  // K order (kx, c) of the A rows.
+  alignas(64) uint16_t Wt[K * 2 * 8 * 16 * 2];
+  for (int ky = 0; ky < K; ++ky)
+    for (int kx = 0; kx < K; ++kx)
+      for (int c = 0; c < C; ++c)
+        for (int n = 0; n < O; ++n) {
+          const uint16_t v = wp[((n * C + c) * K + ky) * K + kx];
+          const float f = bf16_to_float(v);
+          finite &= std::isfinite(f);
+          weight_max = std::max(weight_max, std::fabs(f));
+          Wt[(((ky * 2 + n / 16) * 8 + kx) * 16 + n % 16) * 2 + c] = v;
+        }
+  // |sum| <= 128 * max|w| (pixels <= 1) + max|b|: far from overflow, the int16 shortcut is exact.
+  const bool fast = finite && 128.0 * weight_max + bias_max < 1e37;
+  const int64_t B = pixels.size(0);
+  auto out = torch::empty({B, O, PH, PW},
+                          torch::dtype(torch::kBFloat16).memory_format(at::MemoryFormat::ChannelsLast));
+  torch::Tensor arg;
+  if (want_argmax) arg = torch::empty({B, PH, PW, O}, torch::dtype(torch::kUInt8));
+  (fast ? run<true> : run<false>)(pixels.data_ptr<uint8_t>(), Wt, bias_f, (uint16_t*)out.data_ptr(),
+                                  want_argmax ? arg.data_ptr<uint8_t>() : nullptr, B);
+  return {out, arg};
+#else
+  TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");
+  return {};
+#endif
+}
