@@ -159,22 +159,24 @@ amx_only = pytest.mark.skipif(
 )
 
 
-def _first_layer(pixels: torch.Tensor, w: torch.Tensor, b: torch.Tensor, amx: bool, monkeypatch):
-    """first_layer's output and its weight and bias gradients, with or without the AMX kernel."""
+def _first_layer(
+    pixels: torch.Tensor, w: torch.Tensor, b: torch.Tensor, amx: bool, monkeypatch, grad_scale=0.01
+):
+    """first_layer's output and its weight and bias gradients, with or without the AMX kernels."""
     monkeypatch.setattr(fused, "AMX_ENABLED", amx)
     w = w.clone().requires_grad_(True)
     b = b.clone().requires_grad_(True)
     y = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1.0 / 255.0)
-    grad = torch.randn(y.shape, generator=torch.Generator().manual_seed(2)) * 0.01
+    grad = torch.randn(y.shape, generator=torch.Generator().manual_seed(2)) * grad_scale
     y.backward(grad.to(torch.bfloat16).contiguous(memory_format=CL))
     return y.detach(), w.grad, b.grad
 
 
 @amx_only
 @pytest.mark.parametrize("batch", [1, 7, 32, 128])
-@pytest.mark.parametrize("weight_scale", [1.0, 10.0])
+@pytest.mark.parametrize("weight_scale, grad_scale", [(1.0, 0.01), (10.0, 300.0)])
 def test_first_layer_in_one_amx_pass_is_the_same_bits(
-    batch: int, weight_scale: float, monkeypatch
+    batch: int, weight_scale: float, grad_scale: float, monkeypatch
 ) -> None:
     from dqnrobot.agent.network import QNetwork
 
@@ -184,8 +186,8 @@ def test_first_layer_in_one_amx_pass_is_the_same_bits(
     g = torch.Generator().manual_seed(batch)
     pixels = torch.randint(0, 256, (batch, 2, 30, 50), dtype=torch.uint8, generator=g)
     pixels[0, 0, :8].view(-1)[:256] = torch.arange(256, dtype=torch.uint8)  # every pixel value
-    y_amx, gw_amx, gb_amx = _first_layer(pixels, w, b, True, monkeypatch)
-    y_ref, gw_ref, gb_ref = _first_layer(pixels, w, b, False, monkeypatch)
+    y_amx, gw_amx, gb_amx = _first_layer(pixels, w, b, True, monkeypatch, grad_scale)
+    y_ref, gw_ref, gb_ref = _first_layer(pixels, w, b, False, monkeypatch, grad_scale)
     assert y_amx.shape == (batch, 32, 11, 21) and y_amx.is_contiguous(memory_format=CL)
     assert torch.equal(y_amx.view(torch.int16), y_ref.view(torch.int16))  # the bits, -0 too
     assert torch.equal(gw_amx, gw_ref) and torch.equal(gb_amx, gb_ref)

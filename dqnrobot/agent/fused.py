@@ -6,8 +6,9 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
                                  uint8 ``pixels`` (an 8x1 convolution over 16 channels, which
                                  oneDNN runs 2x faster than the 8x8 one over 2 channels)
     first_layer(pixels, w, b)    pool_relu(first_conv(pixels / 255, w, b)): on CPUs with AMX-BF16
-                                 one pass over the pixels that never writes the conv activation
-                                 (kernels/first_layer_amx.cpp), else the two above
+                                 one pass over the pixels that never writes the conv activation,
+                                 and a weight gradient taken straight from the pooled gradient
+                                 and the argmax (kernels/first_layer_amx.cpp); else the two above
 
 The kernels (kernels/fast_path.cpp, kernels/first_layer_amx.cpp) are compiled with
 ``torch.utils.cpp_extension`` the first time a process needs them (~40 s, then cached by torch
@@ -279,6 +280,11 @@ class _FirstLayer(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
         pixels, argmax = ctx.saved_tensors
+        if grad.dtype == torch.bfloat16:
+            # Straight from the pooled gradient and the argmax, in oneDNN's order of the sums:
+            # the bits of the two steps below (first_layer_amx.cpp).
+            grad_weight, grad_bias = _module.first_layer_wgrad(pixels, grad, argmax)
+            return None, grad_weight, grad_bias
         _, _, height, width = pixels.shape
         kh, kw = ctx.weight_shape[2:]
         # The conv output's gradient, from the pooled one and the argmax, as _PoolReLU.backward;

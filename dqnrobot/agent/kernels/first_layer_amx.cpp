@@ -3,6 +3,9 @@
 //   first_layer_fwd(pixels uint8 (B, 2, 30, 50), weight bf16 (32, 2, 8, 8), bias bf16 (32,))
 //     = pool_relu_fwd(conv2d(pixels.to(bf16) * (1/255), weight, bias)), the same bits: the pooled
 //       bf16 (B, 32, 11, 21) channels-last output and the one-byte argmax of pool_relu_fwd.
+//   first_layer_wgrad(pixels, grad_pooled bf16 (B, 32, 11, 21), argmax)
+//     = the weight and bias gradients (bf16) that pool_relu_bwd + fused._first_conv_weight_grad
+//       (oneDNN's brgconv_bwd_w over the row-unfolded pixels) give, the same bits; see its comment.
 //
 // Why: the separate path writes the 2 MB (B = 32) conv activation, then reads it back to pool it;
 // an update's working set no longer fits the 2 MB L2 (docs/choices/speed.md). Here each 16 x 16 fp32
@@ -29,6 +32,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
@@ -197,6 +201,83 @@ bool tile_permission() {  // Linux hands out the AMX tile state only on request,
   static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
   return ok;
 }
+// ------------------------------------------------------------------------------- weight gradient
+// oneDNN's brgconv_bwd_w of the 8x1 conv over the 16 row-unfolded channels m = c * 8 + j sums, for
+// each kernel row kh, into fp32 tile accumulators that carry over from image to image (never
+// zeroed per image and added), over the output rows oh of an image, and per row over the 43 output
+// columns padded to 44, in VNNI pairs (ow = 2p, 2p + 1), 11 pairs per tile op (22 + 22 columns).
+// The sums are rounded to bf16 once at the end. The bias gradient is one running fp32 sum over
+// (image, oh, ow). Found from its source and by experiment; other splits (16 + 5 or 16 + 16 pairs,
+// zero-then-add per image) leave 0-4 of 4,096 weights one bf16 step off. Row 22 and column 42 of
+// the conv output take no gradient (the floor pool drops them) and are skipped: that could change
+// a bit only where a running sum is denormal (the tile unit flushes those).
+//
+// The conv output's gradient is never written: a column pair (2 px, 2 px + 1) is exactly pooled
+// column px, so the pair's B-tile row is the pooled gradient masked by argmax == dy * 2 (even
+// column) and == dy * 2 + 1 (odd column), built straight from grad_pooled and the argmax.
+typedef uint32_t PairRow[16];  // 16 output channels x a VNNI pair of columns, bf16
+constexpr int OH = 23, SROW = 96;
+
+struct WgradWork {
+  alignas(64) uint16_t S[C][H][SROW];  // scaled pixels, zero padded (A rows read up to 31 + 7 + 44)
+  alignas(64) PairRow Bb[OH][2][2][16];  // [oh][channel half][column chunk][pair]
+  alignas(64) uint16_t T[H][16][48];  // A rows m = c * 8 + j: S[c][y][j .. j + 43]
+  alignas(64) float acc[K][2][16][16];  // [kh][channel half][m][channel]
+};
+
+inline void scale_rows(const uint8_t* img, uint16_t (*S)[H][SROW]) {
+  const __m512 scale = _mm512_set1_ps((float)(1.0 / 255.0));
+  for (int c = 0; c < C; ++c)
+    for (int y = 0; y < H; ++y) {
+      const uint8_t* r = img + (c * H + y) * W;
+      for (int x0 = 0; x0 < 64; x0 += 16) {
+        const __mmask16 m = x0 + 16 <= W ? 0xffff : (__mmask16)((1u << (W - x0)) - 1);
+        __m512 f = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(_mm_maskz_loadu_epi8(m, r + x0))), scale);
+        _mm256_storeu_si256((__m256i*)&S[c][y][x0], (__m256i)_mm512_cvtneps_pbh(f));
+      }
+    }
+}
+
+inline __m512 low_bf16(__m512i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(v, 16)); }
+inline __m512 high_bf16(__m512i v) {
+  return _mm512_castsi512_ps(_mm512_and_si512(v, _mm512_set1_epi32((int)0xffff0000u)));
+}
+
+// One image into the accumulators, two kernel rows per pass: tmm0/1 = kh (channel halves),
+// tmm2/3 = kh + 1, tmm4/5 = A rows oh + kh / oh + kh + 1, tmm6/7 = B (gradient pairs).
+void wgrad_image(WgradWork& w) {
+  for (int y = 0; y < H; ++y)
+    for (int c = 0; c < C; ++c)
+      for (int j = 0; j < K; ++j) {
+        const uint16_t* src = &w.S[c][y][j];
+        uint16_t* dst = w.T[y][c * 8 + j];
+        _mm512_storeu_si512((void*)dst, _mm512_loadu_si512((const void*)src));
+        _mm256_storeu_si256((__m256i*)(dst + 32), _mm256_loadu_si256((const __m256i*)(src + 32)));
+      }
+  for (int kh = 0; kh < K; kh += 2) {
+    _tile_loadd(0, w.acc[kh][0], 64);
+    _tile_loadd(1, w.acc[kh][1], 64);
+    _tile_loadd(2, w.acc[kh + 1][0], 64);
+    _tile_loadd(3, w.acc[kh + 1][1], 64);
+    for (int oh = 0; oh < OH - 1; ++oh) {
+#pragma GCC unroll 2
+      for (int chunk = 0; chunk < 2; ++chunk) {
+        _tile_loadd(6, w.Bb[oh][0][chunk], 64);
+        _tile_loadd(7, w.Bb[oh][1][chunk], 64);
+        _tile_loadd(4, &w.T[oh + kh][0][chunk * 22], 96);
+        _tile_loadd(5, &w.T[oh + kh + 1][0][chunk * 22], 96);
+        _tile_dpbf16ps(0, 4, 6);
+        _tile_dpbf16ps(1, 4, 7);
+        _tile_dpbf16ps(2, 5, 6);
+        _tile_dpbf16ps(3, 5, 7);
+      }
+    }
+    _tile_stored(0, w.acc[kh][0], 64);
+    _tile_stored(1, w.acc[kh][1], 64);
+    _tile_stored(2, w.acc[kh + 1][0], 64);
+    _tile_stored(3, w.acc[kh + 1][1], 64);
+  }
+}
 }  // namespace
 #endif
 
@@ -255,6 +336,87 @@ std::vector<torch::Tensor> first_layer_fwd(torch::Tensor pixels, torch::Tensor w
   (fast ? run<true> : run<false>)(pixels.data_ptr<uint8_t>(), Wt, bias_f, (uint16_t*)out.data_ptr(),
                                   want_argmax ? arg.data_ptr<uint8_t>() : nullptr, B);
   return {out, arg};
+#else
+  TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");
+  return {};
+#endif
+}
+
+std::vector<torch::Tensor> first_layer_wgrad(torch::Tensor pixels, torch::Tensor grad_pooled, torch::Tensor argmax) {
+#ifdef DQNROBOT_AMX
+  TORCH_CHECK(tile_permission(), "the OS refused this process the AMX tile state");
+  TORCH_CHECK(pixels.device().is_cpu() && pixels.scalar_type() == torch::kUInt8 && pixels.dim() == 4 &&
+                  pixels.size(1) == C && pixels.size(2) == H && pixels.size(3) == W,
+              "pixels must be a (B, 2, 30, 50) uint8 CPU tensor");
+  const int64_t B = pixels.size(0);
+  TORCH_CHECK(grad_pooled.scalar_type() == torch::kBFloat16 && grad_pooled.sizes() == torch::IntArrayRef({B, O, PH, PW}),
+              "grad_pooled must be bf16 (B, 32, 11, 21)");
+  TORCH_CHECK(argmax.scalar_type() == torch::kUInt8 && argmax.sizes() == torch::IntArrayRef({B, PH, PW, O}),
+              "argmax must be uint8 (B, 11, 21, 32)");
+  pixels = pixels.contiguous();
+  auto g = grad_pooled.contiguous(at::MemoryFormat::ChannelsLast);
+  auto a = argmax.contiguous();
+  const uint8_t* pix = pixels.data_ptr<uint8_t>();
+  const uint16_t* gp = (const uint16_t*)g.data_ptr();
+  const uint8_t* ap = a.data_ptr<uint8_t>();
+
+  TileConfig cfg;
+  for (int t = 0; t < 4; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }  // 16 m x 16 channels fp32
+  for (int t = 4; t < 6; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 44; }  // A: 22 columns
+  for (int t = 6; t < 8; ++t) { cfg.rows[t] = 11; cfg.colsb[t] = 64; }  // B: 11 pairs
+  // One ~260 KB work area per thread, zeroed once: the cells no image writes (padding columns,
+  // pair 21, row 22) stay zero; the accumulators are cleared per call.
+  static thread_local std::unique_ptr<WgradWork> work;
+  if (!work) {
+    work.reset(new WgradWork);
+    std::memset(work.get(), 0, sizeof(WgradWork));
+  }
+  WgradWork& w = *work;
+  std::memset(w.acc, 0, sizeof(w.acc));
+  _tile_loadconfig(&cfg);
+  __m512 bias0 = _mm512_setzero_ps(), bias1 = _mm512_setzero_ps();
+  for (int64_t b = 0; b < B; ++b) {
+    scale_rows(pix + b * C * H * W, w.S);
+    for (int py = 0; py < PH; ++py)
+      for (int dy = 0; dy < 2; ++dy) {
+        const int oh = 2 * py + dy;
+        const __m256i even = _mm256_set1_epi8(dy * 2), odd = _mm256_set1_epi8(dy * 2 + 1);
+        for (int px = 0; px < PW; ++px) {
+          const int64_t off = ((b * PH + py) * PW + px) * O;
+          const __m512i gv = _mm512_loadu_si512((const void*)(gp + off));
+          const __m256i av = _mm256_loadu_si256((const __m256i*)(ap + off));
+          const __mmask32 m0 = _mm256_cmpeq_epi8_mask(av, even), m1 = _mm256_cmpeq_epi8_mask(av, odd);
+          const int chunk = px < 11 ? 0 : 1, r = px - chunk * 11;
+          __m512i e[2], o[2];
+          for (int h = 0; h < 2; ++h) {
+            const __m512i gh = _mm512_cvtepu16_epi32(h ? _mm512_extracti64x4_epi64(gv, 1) : _mm512_castsi512_si256(gv));
+            e[h] = _mm512_maskz_mov_epi32((__mmask16)(m0 >> (16 * h)), gh);
+            o[h] = _mm512_maskz_mov_epi32((__mmask16)(m1 >> (16 * h)), _mm512_slli_epi32(gh, 16));
+            _mm512_store_si512((__m512i*)w.Bb[oh][h][chunk][r], _mm512_or_si512(e[h], o[h]));
+          }
+          // oneDNN's bias: one running fp32 sum over (b, oh, ow), ow = 2 px then 2 px + 1
+          bias0 = _mm512_add_ps(bias0, low_bf16(e[0]));
+          bias1 = _mm512_add_ps(bias1, low_bf16(e[1]));
+          bias0 = _mm512_add_ps(bias0, high_bf16(o[0]));
+          bias1 = _mm512_add_ps(bias1, high_bf16(o[1]));
+        }
+      }
+    wgrad_image(w);
+  }
+  _tile_release();
+  auto grad_weight = torch::empty({O, C, K, K}, torch::dtype(torch::kBFloat16));
+  auto grad_bias = torch::empty({O}, torch::dtype(torch::kBFloat16));
+  uint16_t* gw = (uint16_t*)grad_weight.data_ptr();
+  alignas(64) uint16_t row[16];
+  for (int kh = 0; kh < K; ++kh)
+    for (int h = 0; h < 2; ++h)
+      for (int m = 0; m < 16; ++m) {
+        _mm256_store_si256((__m256i*)row, (__m256i)_mm512_cvtneps_pbh(_mm512_load_ps(w.acc[kh][h][m])));
+        const int c = m / 8, j = m % 8;
+        for (int n = 0; n < 16; ++n) gw[(((h * 16 + n) * C + c) * K + kh) * K + j] = row[n];
+      }
+  _mm512_storeu_si512(grad_bias.data_ptr(), (__m512i)_mm512_cvtne2ps_pbh(bias1, bias0));
+  return {grad_weight.contiguous(at::MemoryFormat::ChannelsLast), grad_bias};
 #else
   TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");
   return {};
