@@ -218,3 +218,61 @@ def test_first_layer_of_other_shapes_is_first_conv_and_pool_relu() -> None:
     x = (pixels.to(torch.bfloat16) * (1 / 255)).contiguous(memory_format=CL)
     want = _reference_pool_relu(F.conv2d(x, w, b))
     assert torch.equal(fused.first_layer(pixels, w, b, 1 / 255), want)
+
+
+def _second_conv(
+    x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, grad: torch.Tensor, amx: bool, monkeypatch
+):
+    """second_conv's output and its input, weight and bias gradients, with or without AMX."""
+    monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+    x, w, b = (t.clone().requires_grad_(True) for t in (x, w, b))
+    y = fused.second_conv(x, w, b)
+    y.backward(grad)
+    return y.detach(), x.grad, w.grad, b.grad
+
+
+@amx_only
+@pytest.mark.parametrize("batch", [1, 7, 32, 128])
+@pytest.mark.parametrize("sparse", [True, False])
+def test_second_conv_input_gradient_on_amx_is_the_same_bits(
+    batch: int, sparse: bool, monkeypatch
+) -> None:
+    from dqnrobot.agent.network import QNetwork
+
+    torch.manual_seed(batch)
+    conv2 = QNetwork(precision="bf16").features[3]
+    w = conv2.weight.detach().to(torch.bfloat16)
+    b = conv2.bias.detach().to(torch.bfloat16)
+    g = torch.Generator().manual_seed(batch + 1)
+    # the first layer's output: non-negative, about half zeros
+    x = torch.relu(torch.randn(batch, 32, 11, 21, generator=g)).to(torch.bfloat16)
+    grad = torch.randn(batch, 32, 4, 14, generator=g) * 0.01
+    if sparse:  # as after a 2x2 max-pool + ReLU backward: one value per window at most
+        grad = grad * (torch.rand(grad.shape, generator=g) < 0.2)
+    x = x.contiguous(memory_format=CL)
+    grad = grad.to(torch.bfloat16).contiguous(memory_format=CL)
+    got = _second_conv(x, w, b, grad, True, monkeypatch)
+    want = _second_conv(x, w, b, grad, False, monkeypatch)
+    for a, c in zip(got, want, strict=True):
+        assert a.dtype == c.dtype and torch.equal(a.view(torch.int16), c.view(torch.int16))
+    assert got[1].is_contiguous(memory_format=CL) and got[1].abs().max() > 0
+
+
+@amx_only
+def test_the_network_with_and_without_amx_gives_the_same_numbers(monkeypatch) -> None:
+    from dqnrobot.agent.network import QNetwork
+
+    torch.manual_seed(4)
+    net = QNetwork(precision="bf16")
+    x = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
+    runs = []
+    for amx in (True, False):
+        monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+        net.zero_grad()
+        q = net(x)
+        (q * torch.arange(1.0, 5.0)).sum().backward()
+        runs.append((q.detach(), [p.grad.clone() for p in net.parameters()]))
+    (q_amx, g_amx), (q_ref, g_ref) = runs
+    assert torch.equal(q_amx, q_ref)
+    for a, b in zip(g_amx, g_ref, strict=True):
+        assert torch.equal(a, b)

@@ -9,6 +9,8 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
                                  one pass over the pixels that never writes the conv activation,
                                  and a weight gradient taken straight from the pooled gradient
                                  and the argmax (kernels/first_layer_amx.cpp); else the two above
+    second_conv(x, w, b)         conv2d(x, w, b) whose input gradient comes from an AMX kernel
+                                 (kernels/second_conv_amx.cpp) where there is AMX-BF16
 
 The kernels (kernels/fast_path.cpp, kernels/first_layer_amx.cpp) are compiled with
 ``torch.utils.cpp_extension`` the first time a process needs them (~40 s, then cached by torch
@@ -35,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 _KERNELS = Path(__file__).with_name("kernels")
-_SOURCES = [_KERNELS / "fast_path.cpp", _KERNELS / "first_layer_amx.cpp"]
+_SOURCES = [_KERNELS / n for n in ("fast_path.cpp", "first_layer_amx.cpp", "second_conv_amx.cpp")]
 #: False: never build or use the kernels (``DQNROBOT_FUSED=0``; tests switch it to compare).
 ENABLED = os.environ.get("DQNROBOT_FUSED", "1") != "0"
 #: False: the first layer takes first_conv + pool_relu even where AMX could run it in one pass
@@ -319,6 +321,66 @@ def first_layer(
         return _FirstLayer.apply(pixels, weight, bias)
     x = scale_pixels(pixels, scale)
     return pool_relu(first_conv(x, weight, bias, pixels, scale))
+
+
+# ---------------------------------------------------------------------------- second conv
+#: The second conv's geometry that the AMX kernel is written for (the paper's network).
+_AMX_SECOND_INPUT = (32, 11, 21)
+_AMX_SECOND_WEIGHT = (32, 32, 8, 8)
+
+
+class _SecondConv(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        return F.conv2d(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        x, weight = ctx.saved_tensors
+        grad = grad.contiguous(memory_format=_CL)
+        grad_x = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            # oneDNN's order of the sums, so the bits of its backward_data (second_conv_amx.cpp)
+            grad_x = _module.second_conv_input_grad(grad, weight)
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            _, grad_weight, grad_bias = torch.ops.aten.convolution_backward(
+                grad,
+                x,
+                weight,
+                [weight.shape[0]],
+                [1, 1],
+                [0, 0],
+                [1, 1],
+                False,
+                [0, 0],
+                1,
+                [False, True, True],
+            )
+        return grad_x, grad_weight, grad_bias
+
+
+def second_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``conv2d(x, weight, bias)`` (stride 1, no padding) of the network's second layer; on CPUs
+    with AMX-BF16 its input gradient comes from an AMX kernel with oneDNN's bits.
+
+    Args:
+        x: ``(B, 32, 11, 21)`` bf16 channels-last input (the first layer's output).
+        weight: ``(32, 32, 8, 8)`` bf16 weights; bias ``(32,)`` bf16.
+    """
+    if (
+        torch.is_grad_enabled()
+        and x.requires_grad
+        and x.device.type == "cpu"
+        and x.dtype == weight.dtype == bias.dtype == torch.bfloat16
+        and tuple(x.shape[1:]) == _AMX_SECOND_INPUT
+        and tuple(weight.shape) == _AMX_SECOND_WEIGHT
+        and amx_available()
+    ):
+        return _SecondConv.apply(x, weight, bias)
+    return F.conv2d(x, weight, bias)
 
 
 # ---------------------------------------------------------------------------- input

@@ -30,7 +30,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dqnrobot.agent.fused import first_layer, pool_relu
+from dqnrobot.agent.fused import first_layer, pool_relu, second_conv
 from dqnrobot.errors import DqnRobotError
 
 #: Side of the square convolution filters (§4.3: "8x8 weight filters").
@@ -41,6 +41,7 @@ FILTERS = 32
 HIDDEN = 256
 #: Pixels 0..255 -> [0, 1].
 _SCALE = 1.0 / 255.0
+_CL = torch.channels_last
 #: The ways ``QNetwork`` can compute its function (see the module docstring).
 PRECISIONS = ("fp32", "bf16")
 
@@ -129,18 +130,18 @@ class QNetwork(nn.Module):
         """The same function as the reference layers, computed the fast way (module docstring)."""
         conv1, _, _, conv2, _, _, _ = self.features
         cpu = x.device.type == "cpu"
-        dtype = torch.bfloat16 if cpu else conv1.weight.dtype
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu):
             if cpu:
-                # The cast autocast would make, spelled out: first_layer takes bf16 weights. It
-                # scales the pixels itself (uint8 0..255 is exact in bf16; one multiply by 1/255
-                # then rounds once).
+                # The casts autocast would make, spelled out: the kernels take bf16 weights.
+                # first_layer scales the pixels itself (uint8 0..255 is exact in bf16; one
+                # multiply by 1/255 then rounds once).
                 w, b = conv1.weight.to(torch.bfloat16), conv1.bias.to(torch.bfloat16)
                 x = first_layer(x, w, b, _SCALE)
+                w, b = conv2.weight.to(torch.bfloat16), conv2.bias.to(torch.bfloat16)
+                x = pool_relu(second_conv(x, w, b))
             else:
-                x = (x.to(dtype) * _SCALE).contiguous(memory_format=torch.channels_last)
-                x = pool_relu(conv1(x))
-            x = pool_relu(conv2(x))
+                x = (x.to(conv1.weight.dtype) * _SCALE).contiguous(memory_format=_CL)
+                x = pool_relu(conv2(pool_relu(conv1(x))))
             # flatten(1) of an NHWC tensor copies into NCHW order: the same 448 features, in the
             # same order, as the reference, so fc weights mean the same in both paths.
             q = self.head(x.flatten(1))
