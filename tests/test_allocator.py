@@ -1,5 +1,6 @@
 """With the allocator set as training sets it, an update stops faulting in fresh pages."""
 
+import os
 import subprocess
 import sys
 
@@ -29,11 +30,16 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 20)
 
 
 def _faults_per_update(keep: bool) -> float:
+    # Without the AMX kernels, as on every CPU that lacks AMX-BF16: there the first conv's 2 MB
+    # activation is allocated and freed every update, and glibc's defaults serve it from fresh
+    # pages. (With them the largest temporaries are gone, and the defaults fault only ~3-45
+    # times per update against ~0.3-6 with the thresholds: too noisy to assert on.)
     out = subprocess.run(
         [sys.executable, "-c", SCRIPT, "1" if keep else "0"],
         capture_output=True,
         text=True,
         check=True,
+        env={**os.environ, "DQNROBOT_AMX": "0"},
     )
     return float(out.stdout.strip().splitlines()[-1])
 
@@ -41,7 +47,7 @@ def _faults_per_update(keep: bool) -> float:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt only")
 def test_updates_reuse_their_memory() -> None:
     plain, kept = _faults_per_update(False), _faults_per_update(True)
-    # measured: ~790 page faults per update with glibc's defaults, ~19 with the thresholds
+    # measured: ~580-600 page faults per update with glibc's defaults, ~16-24 with the thresholds
     assert kept < 100 < plain
 
 

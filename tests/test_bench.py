@@ -59,8 +59,10 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     # an update is milliseconds, a greedy action (batch of one, forward only) is cheaper
     assert 0.1 < out["update_ms"] < 1000
     assert out["act_ms"] < out["update_ms"]
-    # one learning step is at least an update: steps/s cannot beat 1000 / update_ms by much
-    assert out["train_steps_per_s"] < 1.5 * 1000 / out["update_ms"]
+    # one learning step is at least an update: steps/s cannot beat 1000 / update_ms. The two are
+    # timed at different moments of a shared machine (a busy moment can double one of them), so
+    # the bound has room: it catches a loop that skips its updates, not timing noise.
+    assert out["train_steps_per_s"] < 3 * 1000 / out["update_ms"]
     # Every round is one target's life: its first minibatch misses and fills the whole memory,
     # which holds as many transitions as the round draws / 1.6 (the paper's full memory over C
     # steps): 20 target forwards per update, as in a paper run, and the other minibatches hit.

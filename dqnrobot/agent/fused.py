@@ -9,7 +9,7 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
                                  one pass over the pixels that never writes the conv activation,
                                  and a weight gradient taken straight from the pooled gradient
                                  and the argmax (kernels/first_layer_amx.cpp); else the two above
-    second_conv(x, w, b)         conv2d(x, w, b) whose input gradient comes from an AMX kernel
+    second_conv(x, w, b)         conv2d(x, w, b) whose gradients come from AMX kernels
                                  (kernels/second_conv_amx.cpp) where there is AMX-BF16
 
 The kernels (kernels/fast_path.cpp, kernels/first_layer_amx.cpp) are compiled with
@@ -346,25 +346,14 @@ class _SecondConv(torch.autograd.Function):
             # oneDNN's order of the sums, so the bits of its backward_data (second_conv_amx.cpp)
             grad_x = _module.second_conv_input_grad(grad, weight)
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
-            _, grad_weight, grad_bias = torch.ops.aten.convolution_backward(
-                grad,
-                x,
-                weight,
-                [weight.shape[0]],
-                [1, 1],
-                [0, 0],
-                [1, 1],
-                False,
-                [0, 0],
-                1,
-                [False, True, True],
-            )
+            # the same for its backward_weights (brgconv_bwd_w)
+            grad_weight, grad_bias = _module.second_conv_weight_grad(x, grad)
         return grad_x, grad_weight, grad_bias
 
 
 def second_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``conv2d(x, weight, bias)`` (stride 1, no padding) of the network's second layer; on CPUs
-    with AMX-BF16 its input gradient comes from an AMX kernel with oneDNN's bits.
+    with AMX-BF16 its gradients come from AMX kernels with oneDNN's bits.
 
     Args:
         x: ``(B, 32, 11, 21)`` bf16 channels-last input (the first layer's output).
@@ -372,7 +361,7 @@ def second_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> to
     """
     if (
         torch.is_grad_enabled()
-        and x.requires_grad
+        and (x.requires_grad or weight.requires_grad)
         and x.device.type == "cpu"
         and x.dtype == weight.dtype == bias.dtype == torch.bfloat16
         and tuple(x.shape[1:]) == _AMX_SECOND_INPUT

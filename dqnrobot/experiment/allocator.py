@@ -6,7 +6,9 @@ pages, or trims them off the heap when they are freed, so every update faulted i
 (1.2 ms of kernel time, and cold caches after it: ~2.5 ms of a ~12 ms update, measured with
 ``getrusage`` minor faults; docs/choices/speed.md). With a high mmap and trim threshold the
 same memory is reused from one update to the next: ~25 faults per update. The cost is that the
-process keeps its peak heap (tens of MB) until it exits.
+process keeps its peak heap (tens of MB) until it exits. (Where the AMX kernels of
+agent/fused.py run, the 2 MB activation is never written and the defaults fault only ~3-45 times
+per update, against ~0.3-6 with the thresholds; the setting matters on CPUs without AMX-BF16.)
 
 Only glibc has these knobs (``mallopt``); elsewhere this does nothing.
 """

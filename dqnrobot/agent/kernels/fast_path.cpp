@@ -18,7 +18,8 @@
 //    first convolution, its pool and its ReLU in one AMX pass, and its weight gradient straight
 //    from the pooled gradient and the argmax, on CPUs with AMX-BF16.
 //
-// 4. second_conv_input_grad (second_conv_amx.cpp): the second convolution's input gradient, AMX.
+// 4. second_conv_input_grad / second_conv_weight_grad (second_conv_amx.cpp): the second
+//    convolution's gradients, AMX.
 #include <torch/extension.h>
 #include <cstdint>
 #include <cstring>
@@ -178,12 +179,14 @@ std::vector<torch::Tensor> first_layer_fwd(torch::Tensor pixels, torch::Tensor w
 std::vector<torch::Tensor> first_layer_wgrad(torch::Tensor pixels, torch::Tensor grad_pooled, torch::Tensor argmax);
 // second_conv_amx.cpp
 torch::Tensor second_conv_input_grad(torch::Tensor grad_out, torch::Tensor weight);
+std::vector<torch::Tensor> second_conv_weight_grad(torch::Tensor x, torch::Tensor grad_out);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("first_layer_ready", &first_layer_ready, "whether first_layer_fwd can run here (AMX)");
   m.def("first_layer_fwd", &first_layer_fwd, "uint8 frames -> pool_relu(conv1) bf16 NHWC + argmax, AMX");
   m.def("first_layer_wgrad", &first_layer_wgrad, "weight and bias gradients of first_layer_fwd, AMX");
   m.def("second_conv_input_grad", &second_conv_input_grad, "input gradient of the second conv, AMX");
+  m.def("second_conv_weight_grad", &second_conv_weight_grad, "weight and bias gradients of the second conv, AMX");
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
   m.def("unfold_rows", &unfold_rows, "uint8 frames -> bf16 row-unfolded NHWC conv input");
   m.def("pool_relu_fwd", &pool_relu_fwd, "relu(max_pool2d(x, 2)) and argmax bytes, NHWC");

@@ -1,13 +1,16 @@
-// The input gradient of the network's second convolution (conv 32@8x8 over 32 channels, 11 x 21
+// The input and weight gradients of the network's second convolution (conv 32@8x8 over 32 channels, 11 x 21
 // -> 4 x 14) on AMX (loaded with fast_path.cpp by dqnrobot/agent/fused.py):
 //
 //   second_conv_input_grad(grad_out bf16 (B, 32, 4, 14), weight bf16 (32, 32, 8, 8))
 //     -> grad_in bf16 (B, 32, 11, 21) channels-last, the bits of
 //        aten::convolution_backward(..., output_mask = [True, False, False])[0], which oneDNN runs
-//        as brg_conv_bwd:avx10_1_512_amx+brg_conv_fwd:avx10_1_512_amx (backward_data).
+//        as brg_conv_bwd:avx10_1_512_amx+brg_conv_fwd:avx10_1_512_amx (backward_data);
+//   second_conv_weight_grad(x bf16 (B, 32, 11, 21), grad_out) -> (grad_weight bf16 (32, 32, 8, 8)
+//        channels-last, grad_bias bf16 (32,)), the bits of output_mask = [False, True, True]
+//        (brgconv_bwd_w:avx10_1_512_amx); see the comment above its code.
 //
-// Why: oneDNN takes ~0.7-0.9 ms for it at B = 32, the largest single item of an update after the
-// first layer's kernels (docs/choices/speed.md); this kernel ~0.23 ms.
+// Why: oneDNN takes ~0.7-0.9 ms for each at B = 32, the largest items of an update after the
+// first layer's kernels (docs/choices/speed.md); these kernels ~0.23 and ~0.3 ms.
 //
 // Same bits: oneDNN computes the data gradient as a forward convolution of the 7-padded dY with
 // the flipped kernel. bf16 x bf16 products are exact in fp32, so only the fp32 summation order
@@ -27,6 +30,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <vector>
 
 #if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
 #define DQNROBOT_AMX 1
@@ -171,6 +175,134 @@ void run(const uint16_t* dy, const uint16_t* Wt, uint16_t* dx, int64_t B) {
   }
   _tile_release();
 }
+
+// ------------------------------------------------------------------------------- weight gradient
+// oneDNN's brgconv_bwd_w for this shape (jit_brgemm_conv_bwd_w.cpp, compute_diff_weights_2d): for
+// each image and each kernel tap (kh, kw), one brgemm call whose batch runs over the 4 output rows
+// and whose reduction runs over the 14 output columns in VNNI pairs: per (image, row) one tile op
+// of 7 pairs into fp32 accumulators that carry over from image to image; one rounding to bf16 at
+// the end. The bias gradient is one running fp32 sum over (image, row, column). Zeroing the tiles
+// per image and adding leaves 1-26 of the 32,768 weights one bf16 step off (measured).
+//
+// Here: M = 16 output channels (A = grad_out transposed, rows oc, K = ow), N = 16 input channels
+// (B = x rows in VNNI pairs along iw, starting at iw = kw: an even and an odd-shifted copy), so the
+// C tiles come out as [oc][ic], the channels-last weight layout (oc, kh, kw, ic). Taps outermost,
+// then images, then rows: the same sequence of tile ops per accumulator as oneDNN's, with the four
+// accumulators kept in tiles for the whole batch.
+namespace weights {
+constexpr int H = IH, W = IW, NP = OW / 2;  // 7 column pairs
+constexpr int NQ = 11;  // iw pairs kept per row: q = 0..10 covers iw = s + 2q, s + 2q + 1 (s = 0, 1)
+
+// Per image prepared operands.
+struct alignas(64) Img {
+  uint16_t A[OH][C][16];                // grad_out transposed: [oh][oc][ow] (ow 14, 15 = 0)
+  uint32_t Bv[2][H][NQ][C];             // x pairs: [shift s][ih][q][ic] = x[ih][s+2q] | x[ih][s+2q+1] << 16
+};
+std::vector<torch::Tensor> weight_grad(torch::Tensor x, torch::Tensor g) {
+  TORCH_CHECK(x.scalar_type() == torch::kBFloat16 && x.dim() == 4 && x.size(1) == C && x.size(2) == H &&
+                  x.size(3) == W, "x must be bf16 (B,32,11,21)");
+  const int64_t B = x.size(0);
+  TORCH_CHECK(g.scalar_type() == torch::kBFloat16 && g.sizes() == torch::IntArrayRef({B, C, OH, OW}),
+              "grad_out must be bf16 (B,32,4,14)");
+  auto xc = x.contiguous(at::MemoryFormat::ChannelsLast);  // [b][ih][iw][ic]
+  auto gc = g.contiguous(at::MemoryFormat::ChannelsLast);  // [b][oh][ow][oc]
+  const uint16_t* xp = (const uint16_t*)xc.data_ptr();
+  const uint16_t* gp = (const uint16_t*)gc.data_ptr();
+
+  // One work area per thread, grown as needed, never cleared: every cell a tile reads is written.
+  static thread_local std::vector<Img> work_buf;
+  if ((int64_t)work_buf.size() < B) work_buf.resize(B);
+  Img* work = work_buf.data();
+  const __m512i lo_idx = _mm512_set_epi16(47, 15, 46, 14, 45, 13, 44, 12, 43, 11, 42, 10, 41, 9, 40, 8, 39, 7, 38, 6,
+                                          37, 5, 36, 4, 35, 3, 34, 2, 33, 1, 32, 0);
+  const __m512i hi_idx = _mm512_add_epi16(lo_idx, _mm512_set1_epi16(16));
+  // gather index for A rows oc, oc + 1: lane j -> pair (j & 7) of channel oc + (j >> 3); pair 7 = zeros
+  alignas(64) uint32_t P[8][C];  // grad_out pairs [p][oc] = g[2p][oc] | g[2p + 1][oc] << 16, row 7 zero
+  std::memset(P[7], 0, sizeof(P[7]));
+  alignas(64) int32_t gidx_arr[16];
+  for (int j = 0; j < 16; ++j) gidx_arr[j] = (j & 7) * C + (j >> 3);
+  const __m512i gidx = _mm512_load_si512(gidx_arr);
+  // bias: one running fp32 sum over (b, oh, ow)
+  __m512 bias0 = _mm512_setzero_ps(), bias1 = _mm512_setzero_ps();
+  for (int64_t b = 0; b < B; ++b) {
+    Img& im = work[b];
+    const uint16_t* gb = gp + b * OH * OW * C;
+    for (int oh = 0; oh < OH; ++oh) {
+      for (int p = 0; p < NP; ++p) {
+        const __m512i a = _mm512_loadu_si512((const void*)(gb + (oh * OW + 2 * p) * C));
+        const __m512i c = _mm512_loadu_si512((const void*)(gb + (oh * OW + 2 * p + 1) * C));
+        bias0 = _mm512_add_ps(bias0, _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(a)), 16)));
+        bias1 = _mm512_add_ps(bias1, _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(a, 1)), 16)));
+        bias0 = _mm512_add_ps(bias0, _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(c)), 16)));
+        bias1 = _mm512_add_ps(bias1, _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(c, 1)), 16)));
+        _mm512_store_si512((void*)&P[p][0], _mm512_permutex2var_epi16(a, lo_idx, c));
+        _mm512_store_si512((void*)&P[p][16], _mm512_permutex2var_epi16(a, hi_idx, c));
+      }
+      uint32_t* dst = (uint32_t*)&im.A[oh][0][0];  // 8 uint32 per oc row
+      for (int oc = 0; oc < C; oc += 2)
+        _mm512_store_si512((void*)(dst + oc * 8), _mm512_i32gather_epi32(_mm512_add_epi32(gidx, _mm512_set1_epi32(oc)), (const void*)&P[0][0], 4));
+    }
+    const uint16_t* xb = xp + b * H * W * C;
+    for (int ih = 0; ih < H; ++ih) {
+      const uint16_t* row = xb + ih * W * C;
+      for (int s = 0; s < 2; ++s)
+        for (int q = 0; q < NQ; ++q) {
+          const int i0 = s + 2 * q, i1 = i0 + 1;
+          const __m512i a = i0 < W ? _mm512_loadu_si512((const void*)(row + i0 * C)) : _mm512_setzero_si512();
+          const __m512i c = i1 < W ? _mm512_loadu_si512((const void*)(row + i1 * C)) : _mm512_setzero_si512();
+          _mm512_store_si512((void*)&im.Bv[s][ih][q][0], _mm512_permutex2var_epi16(a, lo_idx, c));
+          _mm512_store_si512((void*)&im.Bv[s][ih][q][16], _mm512_permutex2var_epi16(a, hi_idx, c));
+        }
+    }
+  }
+
+  TileConfig cfg;
+  for (int t = 0; t < 4; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }   // C: 16 oc x 16 ic fp32
+  for (int t = 4; t < 6; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 28; }   // A: 16 oc x 14 ow
+  for (int t = 6; t < 8; ++t) { cfg.rows[t] = NP; cfg.colsb[t] = 64; }   // B: 7 pairs x 16 ic
+  _tile_loadconfig(&cfg);
+
+  auto grad_weight = torch::empty({C, C, K, K}, torch::dtype(torch::kBFloat16).memory_format(at::MemoryFormat::ChannelsLast));
+  uint16_t* gwp = (uint16_t*)grad_weight.data_ptr();  // memory order (oc, kh, kw, ic)
+  alignas(64) float acc[4][16][16];
+  for (int kh = 0; kh < K; ++kh)
+    for (int kw = 0; kw < K; ++kw) {
+      const int s = kw & 1, q0 = kw >> 1;
+      _tile_zero(0);
+      _tile_zero(1);
+      _tile_zero(2);
+      _tile_zero(3);
+      for (int64_t b = 0; b < B; ++b) {
+        const Img& im = work[b];
+#pragma GCC unroll 4
+        for (int oh = 0; oh < OH; ++oh) {
+          _tile_loadd(4, &im.A[oh][0][0], 32);
+          _tile_loadd(5, &im.A[oh][16][0], 32);
+          _tile_loadd(6, &im.Bv[s][oh + kh][q0][0], C * 4);
+          _tile_loadd(7, &im.Bv[s][oh + kh][q0][16], C * 4);
+          _tile_dpbf16ps(0, 4, 6);
+          _tile_dpbf16ps(1, 4, 7);
+          _tile_dpbf16ps(2, 5, 6);
+          _tile_dpbf16ps(3, 5, 7);
+        }
+      }
+      _tile_stored(0, acc[0], 64);  // [oc 0..15][ic 0..15]
+      _tile_stored(1, acc[1], 64);  // [oc 0..15][ic 16..31]
+      _tile_stored(2, acc[2], 64);  // [oc 16..31][ic 0..15]
+      _tile_stored(3, acc[3], 64);
+      for (int h = 0; h < 2; ++h)
+        for (int r = 0; r < 16; ++r) {
+          uint16_t* o = gwp + (((h * 16 + r) * K + kh) * K + kw) * C;
+          _mm512_storeu_si512((void*)o, (__m512i)_mm512_cvtne2ps_pbh(_mm512_load_ps(acc[2 * h + 1][r]), _mm512_load_ps(acc[2 * h][r])));
+        }
+    }
+  _tile_release();
+  auto grad_bias = torch::empty({C}, torch::kBFloat16);
+  _mm512_storeu_si512(grad_bias.data_ptr(), (__m512i)_mm512_cvtne2ps_pbh(bias1, bias0));
+  return {grad_weight, grad_bias};
+}
+
+}  // namespace weights
 }  // namespace
 #endif
 
@@ -192,6 +324,17 @@ torch::Tensor second_conv_input_grad(torch::Tensor grad_out, torch::Tensor weigh
   auto dx = torch::empty({B, C, IH, IW}, torch::dtype(torch::kBFloat16).memory_format(at::MemoryFormat::ChannelsLast));
   if (B > 0) run((const uint16_t*)g.data_ptr(), Wt, (uint16_t*)dx.data_ptr(), B);
   return dx;
+#else
+  TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");
+  return {};
+#endif
+}
+
+std::vector<torch::Tensor> second_conv_weight_grad(torch::Tensor x, torch::Tensor grad_out) {
+#ifdef DQNROBOT_AMX
+  TORCH_CHECK(tile_permission(), "the OS refused this process the AMX tile state");
+  TORCH_CHECK(x.device().is_cpu() && grad_out.device().is_cpu(), "x and grad_out must be CPU tensors");
+  return weights::weight_grad(x, grad_out);
 #else
   TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");
   return {};
