@@ -276,3 +276,43 @@ def test_the_network_with_and_without_amx_gives_the_same_numbers(monkeypatch) ->
     assert torch.equal(q_amx, q_ref)
     for a, b in zip(g_amx, g_ref, strict=True):
         assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------------------- RMSProp
+rmsprop_only = pytest.mark.skipif(
+    not fused.rmsprop_available(), reason="the one-pass RMSProp does not match torch here"
+)
+
+
+@rmsprop_only
+def test_one_pass_rmsprop_is_torchs_step_bit_for_bit(monkeypatch) -> None:
+    from dqnrobot.agent.learner import DQNLearner
+    from dqnrobot.bench.train import _random_memory
+    from dqnrobot.config import load_config
+
+    memory = _random_memory(400, 400)
+    batches = [memory.sample(32) for _ in range(60)]
+    runs = []
+    for exact in (True, False):  # False: optimizer.step() itself
+        monkeypatch.setattr(fused, "_rmsprop_exact", exact)
+        learner = DQNLearner(load_config("method-d"), seed=0)
+        losses = [learner.update(b) for b in batches]
+        state = learner.optimizer.state[learner.flat.data]
+        runs.append((losses, learner.flat.data.clone(), state["square_avg"].clone(), state["step"]))
+    (l1, p1, s1, n1), (l2, p2, s2, n2) = runs
+    assert l1 == l2 and torch.equal(p1, p2) and torch.equal(s1, s2)
+    assert float(n1) == float(n2) == 60.0  # the step count a checkpoint keeps moves on too
+
+
+def test_rmsprop_step_leaves_other_optimizers_to_torch() -> None:
+    p = torch.zeros(5, requires_grad=True)
+    opt = torch.optim.RMSprop([p], lr=0.1, momentum=0.9)
+    for _ in range(2):
+        p.grad = torch.ones(5)
+        fused.rmsprop_step(opt)
+    q = torch.zeros(5, requires_grad=True)
+    ref = torch.optim.RMSprop([q], lr=0.1, momentum=0.9)
+    for _ in range(2):
+        q.grad = torch.ones(5)
+        ref.step()
+    assert torch.equal(p, q) and p.abs().min() > 0

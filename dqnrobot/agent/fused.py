@@ -11,6 +11,8 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
                                  and the argmax (kernels/first_layer_amx.cpp); else the two above
     second_conv(x, w, b)         conv2d(x, w, b) whose gradients come from AMX kernels
                                  (kernels/second_conv_amx.cpp) where there is AMX-BF16
+    rmsprop_step(optimizer)      ``optimizer.step()`` of the learner's RMSprop over its one flat
+                                 tensor, in one pass (kernels/rmsprop.cpp)
 
 The kernels (kernels/fast_path.cpp, kernels/first_layer_amx.cpp) are compiled with
 ``torch.utils.cpp_extension`` the first time a process needs them (~40 s, then cached by torch
@@ -37,7 +39,10 @@ import torch
 import torch.nn.functional as F
 
 _KERNELS = Path(__file__).with_name("kernels")
-_SOURCES = [_KERNELS / n for n in ("fast_path.cpp", "first_layer_amx.cpp", "second_conv_amx.cpp")]
+_SOURCES = [
+    _KERNELS / n
+    for n in ("fast_path.cpp", "first_layer_amx.cpp", "second_conv_amx.cpp", "rmsprop.cpp")
+]
 #: False: never build or use the kernels (``DQNROBOT_FUSED=0``; tests switch it to compare).
 ENABLED = os.environ.get("DQNROBOT_FUSED", "1") != "0"
 #: False: the first layer takes first_conv + pool_relu even where AMX could run it in one pass
@@ -379,3 +384,75 @@ def scale_pixels(pixels: torch.Tensor, scale: float) -> torch.Tensor:
     if pixels.dtype == torch.uint8 and pixels.device.type == "cpu" and _load() is not None:
         return _module.scale_pixels(pixels, _pixel_table(scale))
     return (pixels.to(torch.bfloat16) * scale).contiguous(memory_format=_CL)
+
+
+# ---------------------------------------------------------------------------- RMSProp
+_rmsprop_exact: bool | None = None
+
+
+def _rmsprop_matches_torch() -> bool:
+    """Run torch's RMSprop and the kernel side by side on awkward data (wide magnitudes, exact
+    zeros, tiny and huge averages) for a few steps: the kernel is used only if every bit agrees,
+    so a torch or CPU whose sqrt differs falls back to ``optimizer.step()``."""
+    g = torch.Generator().manual_seed(0)
+    n = 70_001  # not a multiple of 16: the tail path too
+    param = torch.randn(n, generator=g)
+    square_avg = torch.rand(n, generator=g) * torch.logspace(-30, 20, n)
+    square_avg[:100] = 0.0
+    mine_p, mine_s = param.clone(), square_avg.clone()
+    opt = torch.optim.RMSprop([param.requires_grad_(True)], lr=0.00025, alpha=0.95, eps=0.01)
+    for step in range(3):
+        grad = torch.randn(n, generator=g) * torch.logspace(-12, 6, n)
+        grad[100:200] = 0.0
+        param.grad = grad
+        if step == 0:
+            opt.step()  # torch creates its state; copy it
+            mine_p, mine_s = param.detach().clone(), opt.state[param]["square_avg"].clone()
+            continue
+        opt.step()
+        _module.rmsprop_step(mine_p, grad, mine_s, 0.00025, 0.95, 0.01)
+    state = opt.state[param]["square_avg"]
+    same = lambda a, b: torch.equal(a.view(torch.int32), b.view(torch.int32))  # noqa: E731
+    return same(mine_p, param.detach()) and same(mine_s, state)
+
+
+def rmsprop_available() -> bool:
+    """True when ``rmsprop_step`` runs the one-pass kernel here (it matched torch bit for bit)."""
+    global _rmsprop_exact
+    if _load() is None or not _module.rmsprop_ready():
+        return False
+    if _rmsprop_exact is None:
+        _rmsprop_exact = _rmsprop_matches_torch()
+    return _rmsprop_exact
+
+
+def rmsprop_step(optimizer: torch.optim.Optimizer) -> None:
+    """``optimizer.step()`` for a ``torch.optim.RMSprop`` over one flat fp32 CPU tensor, in one
+    pass where the kernel reproduces torch's bits (``rmsprop_available``); otherwise, for any
+    other setting, and for the first step (which creates torch's state), ``optimizer.step()``."""
+    group = optimizer.param_groups[0]
+    params = group["params"]
+    state = optimizer.state[params[0]] if len(params) == 1 else {}
+    param = params[0]
+    if (
+        isinstance(optimizer, torch.optim.RMSprop)
+        and len(optimizer.param_groups) == 1
+        and len(params) == 1
+        and "square_avg" in state
+        and param.grad is not None
+        and param.dtype == param.grad.dtype == torch.float32
+        and param.device.type == "cpu"
+        and param.is_contiguous()
+        and param.grad.is_contiguous()
+        and not (group["momentum"] or group["centered"] or group["weight_decay"])
+        and not (group["maximize"] or group.get("foreach") or group.get("differentiable"))
+        and not isinstance(group["lr"], torch.Tensor)
+        and rmsprop_available()
+    ):
+        with torch.no_grad():
+            _module.rmsprop_step(
+                param, param.grad, state["square_avg"], group["lr"], group["alpha"], group["eps"]
+            )
+            state["step"] += 1
+        return
+    optimizer.step()

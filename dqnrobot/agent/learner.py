@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dqnrobot.agent.flat_params import FlatParameters
+from dqnrobot.agent.fused import rmsprop_step
 from dqnrobot.agent.network import PRECISIONS, QNetwork
 from dqnrobot.agent.replay import Batch, ReplayMemory
 from dqnrobot.agent.target_cache import TargetValueCache
@@ -257,7 +258,8 @@ class DQNLearner:
         self.flat.zero_grad()
         loss.backward()
         self.flat.check()
-        self.optimizer.step()
+        # optimizer.step(), in one pass where a kernel reproduces its bits (agent/fused.py)
+        rmsprop_step(self.optimizer)
         self.updates += 1
         return float(loss.item()), float(q_all.detach().max(dim=1).values.mean().item())
 

@@ -20,6 +20,8 @@
 //
 // 4. second_conv_input_grad / second_conv_weight_grad (second_conv_amx.cpp): the second
 //    convolution's gradients, AMX.
+//
+// 5. rmsprop_step (rmsprop.cpp): torch.optim.RMSprop's step over the flat parameters in one pass.
 #include <torch/extension.h>
 #include <cstdint>
 #include <cstring>
@@ -180,6 +182,10 @@ std::vector<torch::Tensor> first_layer_wgrad(torch::Tensor pixels, torch::Tensor
 // second_conv_amx.cpp
 torch::Tensor second_conv_input_grad(torch::Tensor grad_out, torch::Tensor weight);
 std::vector<torch::Tensor> second_conv_weight_grad(torch::Tensor x, torch::Tensor grad_out);
+// rmsprop.cpp
+bool rmsprop_ready();
+void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg, double lr, double alpha,
+                  double eps);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("first_layer_ready", &first_layer_ready, "whether first_layer_fwd can run here (AMX)");
@@ -187,6 +193,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("first_layer_wgrad", &first_layer_wgrad, "weight and bias gradients of first_layer_fwd, AMX");
   m.def("second_conv_input_grad", &second_conv_input_grad, "input gradient of the second conv, AMX");
   m.def("second_conv_weight_grad", &second_conv_weight_grad, "weight and bias gradients of the second conv, AMX");
+  m.def("rmsprop_ready", &rmsprop_ready, "whether rmsprop_step can reproduce torch's sqrt here");
+  m.def("rmsprop_step", &rmsprop_step, "torch's RMSprop step in one pass, in place");
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
   m.def("unfold_rows", &unfold_rows, "uint8 frames -> bf16 row-unfolded NHWC conv input");
   m.def("pool_relu_fwd", &pool_relu_fwd, "relu(max_pool2d(x, 2)) and argmax bytes, NHWC");
