@@ -316,3 +316,33 @@ def test_rmsprop_step_leaves_other_optimizers_to_torch() -> None:
         q.grad = torch.ones(5)
         ref.step()
     assert torch.equal(p, q) and p.abs().min() > 0
+
+
+@amx_only
+@pytest.mark.parametrize("batch", [1, 7, 32, 128])
+@pytest.mark.parametrize("scale", [1.0, 10.0])
+def test_second_layer_in_one_amx_pass_is_the_same_bits(
+    batch: int, scale: float, monkeypatch
+) -> None:
+    from dqnrobot.agent.network import QNetwork
+
+    torch.manual_seed(batch)
+    conv2 = QNetwork(precision="bf16").features[3]
+    w = (conv2.weight.detach() * scale).to(torch.bfloat16)
+    b = (conv2.bias.detach() * scale).to(torch.bfloat16)
+    g = torch.Generator().manual_seed(batch + 2)
+    x = torch.relu(torch.randn(batch, 32, 11, 21, generator=g)).to(torch.bfloat16)
+    x = x.contiguous(memory_format=CL)
+    grad = (torch.randn(batch, 32, 2, 7, generator=g) * 0.01).to(torch.bfloat16)
+    runs = []
+    for amx in (True, False):
+        monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+        xs, ws, bs = (t.clone().requires_grad_(True) for t in (x, w, b))
+        y = fused.second_layer(xs, ws, bs)
+        y.backward(grad.contiguous(memory_format=CL))
+        with torch.no_grad():
+            y_no_grad = fused.second_layer(x, w, b)
+        runs.append((y.detach(), y_no_grad, xs.grad, ws.grad, bs.grad))
+    for a, c in zip(*runs, strict=True):
+        assert a.shape == c.shape and torch.equal(a.view(torch.int16), c.view(torch.int16))
+    assert runs[0][0].shape == (batch, 32, 2, 7) and (runs[0][0] > 0).any()

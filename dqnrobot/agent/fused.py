@@ -11,6 +11,8 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
                                  and the argmax (kernels/first_layer_amx.cpp); else the two above
     second_conv(x, w, b)         conv2d(x, w, b) whose gradients come from AMX kernels
                                  (kernels/second_conv_amx.cpp) where there is AMX-BF16
+    second_layer(x, w, b)        pool_relu(second_conv(x, w, b)): with AMX-BF16 the forward in
+                                 one pass too
     rmsprop_step(optimizer)      ``optimizer.step()`` of the learner's RMSprop over its one flat
                                  tensor, in one pass (kernels/rmsprop.cpp)
 
@@ -345,15 +347,62 @@ class _SecondConv(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
         x, weight = ctx.saved_tensors
-        grad = grad.contiguous(memory_format=_CL)
-        grad_x = grad_weight = grad_bias = None
-        if ctx.needs_input_grad[0]:
-            # oneDNN's order of the sums, so the bits of its backward_data (second_conv_amx.cpp)
-            grad_x = _module.second_conv_input_grad(grad, weight)
-        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
-            # the same for its backward_weights (brgconv_bwd_w)
-            grad_weight, grad_bias = _module.second_conv_weight_grad(x, grad)
-        return grad_x, grad_weight, grad_bias
+        return _second_conv_grads(ctx, grad, x, weight)
+
+
+def _second_conv_grads(
+    ctx: Any, grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor
+) -> tuple[Any, ...]:
+    """The second conv's input, weight and bias gradients (those asked for), AMX kernels."""
+    grad = grad.contiguous(memory_format=_CL)
+    grad_x = grad_weight = grad_bias = None
+    if ctx.needs_input_grad[0]:
+        # oneDNN's order of the sums, so the bits of its backward_data (second_conv_amx.cpp)
+        grad_x = _module.second_conv_input_grad(grad, weight)
+    if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+        # the same for its backward_weights (brgconv_bwd_w)
+        grad_weight, grad_bias = _module.second_conv_weight_grad(x, grad)
+    return grad_x, grad_weight, grad_bias
+
+
+class _SecondLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
+        want_grad = any(ctx.needs_input_grad)
+        y, argmax = _module.second_layer_fwd(x, weight, bias, want_grad)
+        if want_grad:
+            ctx.save_for_backward(x, weight, argmax)
+            ctx.conv_hw = (x.shape[2] - weight.shape[2] + 1, x.shape[3] - weight.shape[3] + 1)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        x, weight, argmax = ctx.saved_tensors
+        # The conv output's gradient from the pooled one and the argmax, as _PoolReLU.backward
+        grad_conv = _module.pool_relu_bwd(grad, argmax, *ctx.conv_hw)
+        return _second_conv_grads(ctx, grad_conv, x, weight)
+
+
+def second_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``pool_relu(conv2d(x, weight, bias))`` of the network's second layer, differentiable; on
+    CPUs with AMX-BF16 in one pass forward and with AMX gradients (oneDNN's bits), else
+    ``pool_relu(second_conv(...))``.
+
+    Args:
+        x: ``(B, 32, 11, 21)`` bf16 channels-last input (the first layer's output).
+        weight: ``(32, 32, 8, 8)`` bf16 weights; bias ``(32,)`` bf16.
+    """
+    if (
+        x.device.type == "cpu"
+        and x.dtype == weight.dtype == bias.dtype == torch.bfloat16
+        and tuple(x.shape[1:]) == _AMX_SECOND_INPUT
+        and tuple(weight.shape) == _AMX_SECOND_WEIGHT
+        and amx_available()
+    ):
+        return _SecondLayer.apply(x, weight, bias)
+    return pool_relu(second_conv(x, weight, bias))
 
 
 def second_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

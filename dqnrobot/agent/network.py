@@ -30,7 +30,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dqnrobot.agent.fused import first_layer, pool_relu, second_conv
+from dqnrobot.agent.fused import first_layer, pool_relu, second_layer
 from dqnrobot.errors import DqnRobotError
 
 #: Side of the square convolution filters (§4.3: "8x8 weight filters").
@@ -138,7 +138,7 @@ class QNetwork(nn.Module):
                 w, b = conv1.weight.to(torch.bfloat16), conv1.bias.to(torch.bfloat16)
                 x = first_layer(x, w, b, _SCALE)
                 w, b = conv2.weight.to(torch.bfloat16), conv2.bias.to(torch.bfloat16)
-                x = pool_relu(second_conv(x, w, b))
+                x = second_layer(x, w, b)
             else:
                 x = (x.to(conv1.weight.dtype) * _SCALE).contiguous(memory_format=_CL)
                 x = pool_relu(conv2(pool_relu(conv1(x))))

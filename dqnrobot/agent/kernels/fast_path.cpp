@@ -18,8 +18,8 @@
 //    first convolution, its pool and its ReLU in one AMX pass, and its weight gradient straight
 //    from the pooled gradient and the argmax, on CPUs with AMX-BF16.
 //
-// 4. second_conv_input_grad / second_conv_weight_grad (second_conv_amx.cpp): the second
-//    convolution's gradients, AMX.
+// 4. second_layer_fwd, second_conv_input_grad, second_conv_weight_grad (second_conv_amx.cpp): the
+//    second convolution with its pool and ReLU, and its gradients, AMX.
 //
 // 5. rmsprop_step (rmsprop.cpp): torch.optim.RMSprop's step over the flat parameters in one pass.
 #include <torch/extension.h>
@@ -182,6 +182,8 @@ std::vector<torch::Tensor> first_layer_wgrad(torch::Tensor pixels, torch::Tensor
 // second_conv_amx.cpp
 torch::Tensor second_conv_input_grad(torch::Tensor grad_out, torch::Tensor weight);
 std::vector<torch::Tensor> second_conv_weight_grad(torch::Tensor x, torch::Tensor grad_out);
+std::vector<torch::Tensor> second_layer_fwd(torch::Tensor x, torch::Tensor weight, torch::Tensor bias,
+                                            bool want_argmax);
 // rmsprop.cpp
 bool rmsprop_ready();
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg, double lr, double alpha,
@@ -193,6 +195,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("first_layer_wgrad", &first_layer_wgrad, "weight and bias gradients of first_layer_fwd, AMX");
   m.def("second_conv_input_grad", &second_conv_input_grad, "input gradient of the second conv, AMX");
   m.def("second_conv_weight_grad", &second_conv_weight_grad, "weight and bias gradients of the second conv, AMX");
+  m.def("second_layer_fwd", &second_layer_fwd, "pool_relu(conv2) bf16 NHWC + argmax, AMX");
   m.def("rmsprop_ready", &rmsprop_ready, "whether rmsprop_step can reproduce torch's sqrt here");
   m.def("rmsprop_step", &rmsprop_step, "torch's RMSprop step in one pass, in place");
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");

@@ -1,6 +1,8 @@
-// The input and weight gradients of the network's second convolution (conv 32@8x8 over 32 channels, 11 x 21
+// The network's second convolution (with its pool and ReLU) and its gradients (conv 32@8x8 over 32 channels, 11 x 21
 // -> 4 x 14) on AMX (loaded with fast_path.cpp by dqnrobot/agent/fused.py):
 //
+//   second_layer_fwd(x bf16 (B, 32, 11, 21), weight, bias, want_argmax)
+//     = pool_relu_fwd(conv2d(x, weight, bias)), the same bits (pooled bf16 (B, 32, 2, 7) + argmax);
 //   second_conv_input_grad(grad_out bf16 (B, 32, 4, 14), weight bf16 (32, 32, 8, 8))
 //     -> grad_in bf16 (B, 32, 11, 21) channels-last, the bits of
 //        aten::convolution_backward(..., output_mask = [True, False, False])[0], which oneDNN runs
@@ -28,6 +30,7 @@
 #include <torch/extension.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <vector>
@@ -303,6 +306,137 @@ std::vector<torch::Tensor> weight_grad(torch::Tensor x, torch::Tensor g) {
 }
 
 }  // namespace weights
+
+// ------------------------------------------------------------------------------- forward
+// second_layer_fwd = pool_relu_fwd(conv2d(x, w, b)) in one pass, the same bits as oneDNN's
+// brg_conv_fwd:avx10_1_512_amx followed by pool_relu_fwd: taps (ky, kx) ascending, ky outer, all
+// 32 input channels of a tap in one tile op (K = 32, ascending), the bias added to the finished
+// fp32 sum, one rounding to bf16 (kx outer, or two ops of 16 channels, differ: measured). Pooling as
+// in first_layer_amx.cpp (bf16 patterns compared as int16); a window with a NaN sum falls back to
+// pool_relu_fwd's float rules. Tiles, per image and 16-channel output half: tmm0..3 = output rows
+// 0..3 (14 columns x 16 channels); the A tile of row r, tap (ky, kx) is x[r + ky][kx .. kx + 13],
+// read straight from the channels-last input (64-byte rows, no im2col); tmm4/5 A, tmm6/7 B
+// (alternating taps). The next image is prefetched into L1 while this one multiplies.
+namespace forward {
+constexpr int O = 32, PH = 2, PW = 7;
+constexpr int IMG = IH * IW * C;  // bf16 elements per image
+
+inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; std::memcpy(&f, &u, 4); return f; }
+inline __m512 widen(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
+
+template <bool FINITE>
+inline void pool32(const float* const s[4][2], __m512 bias0, __m512 bias1, uint16_t* out, uint8_t* arg) {
+  if (FINITE) {
+    __m512i h[4];
+    for (int k = 0; k < 4; ++k)
+      h[k] = (__m512i)_mm512_cvtne2ps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][1]), bias1),
+                                          _mm512_add_ps(_mm512_load_ps(s[k][0]), bias0));
+    const __m512i absmask = _mm512_set1_epi16(0x7fff), inf = _mm512_set1_epi16(0x7f80);
+    const __mmask32 nan = _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[0], absmask), inf) |
+                          _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[1], absmask), inf) |
+                          _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[2], absmask), inf) |
+                          _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[3], absmask), inf);
+    if (__builtin_expect(nan != 0, 0)) { pool32<false>(s, bias0, bias1, out, arg); return; }
+    __m512i m = h[0];
+    __m256i which = _mm256_setzero_si256();
+    for (int k = 1; k < 4; ++k) {
+      __mmask32 g = _mm512_cmpgt_epi16_mask(h[k], m);
+      m = _mm512_max_epi16(m, h[k]);
+      which = _mm256_mask_mov_epi8(which, g, _mm256_set1_epi8(k));
+    }
+    __mmask32 pos = _mm512_cmpgt_epi16_mask(m, _mm512_setzero_si512());
+    _mm512_storeu_si512((__m512i*)out, _mm512_maskz_mov_epi16(pos, m));
+    if (arg) _mm256_storeu_si256((__m256i*)arg, _mm256_mask_mov_epi8(_mm256_set1_epi8(4), pos, which));
+  } else {
+    for (int half = 0; half < 2; ++half) {
+      const __m512 bias = half ? bias1 : bias0;
+      __m512 f[4];
+      __m256i h[4];
+      for (int k = 0; k < 4; ++k) {
+        h[k] = (__m256i)_mm512_cvtneps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][half]), bias));
+        f[k] = widen(h[k]);
+      }
+      __m512 m = f[0];
+      __m256i mh = h[0];
+      __m128i which = _mm_setzero_si128();
+      for (int k = 1; k < 4; ++k) {
+        __mmask16 g = _mm512_cmp_ps_mask(f[k], m, _CMP_GT_OQ) | _mm512_cmp_ps_mask(f[k], f[k], _CMP_UNORD_Q);
+        m = _mm512_mask_mov_ps(m, g, f[k]);
+        mh = _mm256_mask_mov_epi16(mh, g, h[k]);
+        which = _mm_mask_mov_epi8(which, g, _mm_set1_epi8(k));
+      }
+      __mmask16 pos = _mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ);
+      __mmask16 keep = pos | _mm512_cmp_ps_mask(m, m, _CMP_UNORD_Q);
+      _mm256_storeu_si256((__m256i*)(out + half * 16), _mm256_maskz_mov_epi16(keep, mh));
+      if (arg) _mm_storeu_si128((__m128i*)(arg + half * 16), _mm_mask_mov_epi8(_mm_set1_epi8(4), pos, which));
+    }
+  }
+}
+
+// Wt[t][h][kp][n][e] = w[h*16+n][c = 2kp+e][ky][kx], t = ky*8+kx (one tile op per tap, K = 32 channels ascending)
+template <bool FINITE>
+void run(const uint16_t* x, const uint16_t* Wt, const float* bias, uint16_t* out, uint8_t* arg, int64_t B) {
+  TileConfig cfg;
+  for (int t = 0; t < 6; ++t) { cfg.rows[t] = OW; cfg.colsb[t] = 64; }  // 14 output columns x 16 ch / A: 14 x 32 K
+  for (int t = 6; t < 8; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }  // B: 16 K pairs x 16 ch
+  _tile_loadconfig(&cfg);
+  alignas(64) float acc[2][OH][16][16];
+  const __m512 bias0 = _mm512_loadu_ps(bias), bias1 = _mm512_loadu_ps(bias + 16);
+  for (int64_t b = 0; b < B; ++b) {
+    const uint16_t* img = x + b * IMG;
+    const uint16_t* next = b + 1 < B ? x + (b + 1) * IMG : nullptr;
+    for (int h = 0; h < 2; ++h) {
+      _tile_zero(0); _tile_zero(1); _tile_zero(2); _tile_zero(3);
+      const uint16_t* wh = Wt + h * 16 * 32;
+#pragma GCC unroll 2
+      for (int t = 0; t < K * K; t += 2) {
+        const int ky = t >> 3, kx = t & 7;
+        const uint16_t* a = img + (ky * IW + kx) * C;
+        if (next) {  // the next image into L1 while this one multiplies: 4 of its 231 lines per step
+          const int line = (h * 32 + (t >> 1)) * 4;
+          if (line < IH * IW) {
+            _mm_prefetch((const char*)(next + line * C), _MM_HINT_T0);
+            _mm_prefetch((const char*)(next + (line + 1) * C), _MM_HINT_T0);
+            _mm_prefetch((const char*)(next + (line + 2) * C), _MM_HINT_T0);
+            _mm_prefetch((const char*)(next + (line + 3) * C), _MM_HINT_T0);
+          }
+        }
+        _tile_loadd(6, wh + (t * 2) * 512, 64);
+        _tile_loadd(4, a, 64);
+        _tile_dpbf16ps(0, 4, 6);
+        _tile_loadd(5, a + IW * C, 64);
+        _tile_dpbf16ps(1, 5, 6);
+        _tile_loadd(4, a + 2 * IW * C, 64);
+        _tile_dpbf16ps(2, 4, 6);
+        _tile_loadd(5, a + 3 * IW * C, 64);
+        _tile_dpbf16ps(3, 5, 6);
+        _tile_loadd(7, wh + ((t + 1) * 2) * 512, 64);
+        _tile_loadd(4, a + C, 64);
+        _tile_dpbf16ps(0, 4, 7);
+        _tile_loadd(5, a + C + IW * C, 64);
+        _tile_dpbf16ps(1, 5, 7);
+        _tile_loadd(4, a + C + 2 * IW * C, 64);
+        _tile_dpbf16ps(2, 4, 7);
+        _tile_loadd(5, a + C + 3 * IW * C, 64);
+        _tile_dpbf16ps(3, 5, 7);
+      }
+      _tile_stored(0, acc[h][0], 64);
+      _tile_stored(1, acc[h][1], 64);
+      _tile_stored(2, acc[h][2], 64);
+      _tile_stored(3, acc[h][3], 64);
+    }
+    for (int py = 0; py < PH; ++py)
+      for (int px = 0; px < PW; ++px) {
+        const float* s[4][2];
+        for (int k = 0; k < 4; ++k)
+          for (int hh = 0; hh < 2; ++hh) s[k][hh] = acc[hh][2 * py + (k >> 1)][2 * px + (k & 1)];
+        const int64_t off = ((b * PH + py) * PW + px) * O;
+        pool32<FINITE>(s, bias0, bias1, out + off, arg ? arg + off : nullptr);
+      }
+  }
+  _tile_release();
+}
+}  // namespace forward
 }  // namespace
 #endif
 
@@ -340,3 +474,51 @@ std::vector<torch::Tensor> second_conv_weight_grad(torch::Tensor x, torch::Tenso
   return {};
 #endif
 }
+
+std::vector<torch::Tensor> second_layer_fwd(torch::Tensor x, torch::Tensor weight, torch::Tensor bias,
+                                            bool want_argmax) {
+#ifdef DQNROBOT_AMX
+  using namespace forward;
+  TORCH_CHECK(tile_permission(), "the OS refused this process the AMX tile state");
+  TORCH_CHECK(x.scalar_type() == torch::kBFloat16 && x.dim() == 4 && x.size(1) == C && x.size(2) == IH && x.size(3) == IW,
+              "x must be bf16 (B, 32, 11, 21)");
+  TORCH_CHECK(weight.scalar_type() == torch::kBFloat16 && weight.sizes() == torch::IntArrayRef({O, C, K, K}), "weight must be bf16 (32, 32, 8, 8)");
+  TORCH_CHECK(bias.scalar_type() == torch::kBFloat16 && bias.numel() == O, "bias must be bf16 (32,)");
+  x = x.contiguous(at::MemoryFormat::ChannelsLast);
+  auto w = weight.contiguous(at::MemoryFormat::ChannelsLast);  // (n, ky, kx, c)
+  auto bb = bias.contiguous();
+  const uint16_t* wp = (const uint16_t*)w.data_ptr();
+  const uint16_t* bp = (const uint16_t*)bb.data_ptr();
+  alignas(64) float bias_f[O];
+  for (int n = 0; n < O; ++n) bias_f[n] = bf16_to_float(bp[n]);
+  static thread_local std::vector<uint16_t> wt_store;
+  wt_store.resize(K * K * 2 * 16 * 32 + 32);
+  uint16_t* Wt = (uint16_t*)(((uintptr_t)wt_store.data() + 63) & ~(uintptr_t)63);
+  {
+    // channels-last weight (n, t, c) as uint32 pairs (c = 2kp, 2kp + 1): wcl[(n * 64 + t) * 16 + kp];
+    // Wt32[(t * 2 + h) * 16 + kp][n] = wcl[((h * 16 + n) * 64 + t) * 16 + kp]: a gather per B-tile row.
+    const int32_t* wcl = (const int32_t*)wp;
+    int32_t* Wt32 = (int32_t*)Wt;
+    const __m512i idx = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                                           _mm512_set1_epi32(K * K * 16));
+    for (int t = 0; t < K * K; ++t)
+      for (int h = 0; h < 2; ++h)
+        for (int kp = 0; kp < 16; ++kp) {
+          __m512i v = _mm512_i32gather_epi32(idx, wcl + (h * 16 * K * K + t) * 16 + kp, 4);
+          _mm512_store_si512((__m512i*)(Wt32 + ((t * 2 + h) * 16 + kp) * 16), v);
+        }
+  }
+  const int64_t B = x.size(0);
+  auto out = torch::empty({B, O, PH, PW}, torch::dtype(torch::kBFloat16).memory_format(at::MemoryFormat::ChannelsLast));
+  torch::Tensor arg;
+  if (want_argmax) arg = torch::empty({B, PH, PW, O}, torch::dtype(torch::kUInt8));
+  if (B > 0)
+    run<true>((const uint16_t*)x.data_ptr(), Wt, bias_f, (uint16_t*)out.data_ptr(),
+                                    want_argmax ? arg.data_ptr<uint8_t>() : nullptr, B);
+  return {out, arg};
+#else
+  TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");
+  return {};
+#endif
+}
+
