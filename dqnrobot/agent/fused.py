@@ -128,7 +128,7 @@ def _source_tag() -> str:
     # A changed source gets a new build name, so the "compiling" notice shows for it too (torch
     # would otherwise rebuild silently under the old name).
     digest = hashlib.sha1()
-    for src in _SOURCES:
+    for src in [*_SOURCES, _KERNELS / "amx.h"]:  # torch does not see a changed header
         digest.update(src.read_bytes())
     return digest.hexdigest()[:8]
 

@@ -35,22 +35,12 @@
 #include <memory>
 #include <vector>
 
-#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
-#define DQNROBOT_AMX 1
-#include <immintrin.h>
-#include <sys/syscall.h>
-#include <unistd.h>
-#endif
+#include "amx.h"
 
 #ifdef DQNROBOT_AMX
 namespace {
+using namespace dqnrobot_amx;
 constexpr int C = 2, H = 30, W = 50, K = 8, O = 32, PH = 11, PW = 21;
-
-struct alignas(64) TileConfig {
-  uint8_t palette = 1, start_row = 0, reserved[14] = {};
-  uint16_t colsb[16] = {};
-  uint8_t rows[16] = {};
-};
 
 TileConfig make_config(int rows) {
   TileConfig c;
@@ -58,65 +48,6 @@ TileConfig make_config(int rows) {
   for (int t = 4; t < 6; ++t) { c.rows[t] = rows; c.colsb[t] = 32; }  // A: 16 bf16 K values
   for (int t = 6; t < 8; ++t) { c.rows[t] = 8; c.colsb[t] = 64; }     // B: 8 K pairs x 16 ch
   return c;
-}
-
-inline float bf16_to_float(uint16_t v) {
-  uint32_t u = (uint32_t)v << 16;
-  float f;
-  std::memcpy(&f, &u, 4);
-  return f;
-}
-
-inline __m512 widen(__m256i v) {
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
-}
-
-// One pooled position, 32 channels. s[k][h]: the 16 fp32 sums of window element k = dy * 2 + dx,
-// channels h * 16 .. h * 16 + 15. FINITE (all sums finite): bf16 bit patterns compared as signed
-// int16 order every value > 0 as floats do and put every value <= 0 (-0 too) below +0, where the
-// ReLU cuts it. Otherwise pool_relu_fwd's rules with NaNs (a NaN wins the window, takes no
-// gradient) are followed in floats.
-template <bool FINITE>
-inline void pool32(const float* const s[4][2], __m512 bias0, __m512 bias1, uint16_t* out, uint8_t* arg) {
-  if (FINITE) {
-    __m512i h[4];
-    for (int k = 0; k < 4; ++k)
-      h[k] = (__m512i)_mm512_cvtne2ps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][1]), bias1),
-                                          _mm512_add_ps(_mm512_load_ps(s[k][0]), bias0));
-    __m512i m = h[0];
-    __m256i which = _mm256_setzero_si256();
-    for (int k = 1; k < 4; ++k) {  // strictly greater: the first of equal maxima wins, as in ATen
-      __mmask32 g = _mm512_cmpgt_epi16_mask(h[k], m);
-      m = _mm512_max_epi16(m, h[k]);
-      which = _mm256_mask_mov_epi8(which, g, _mm256_set1_epi8(k));
-    }
-    __mmask32 pos = _mm512_cmpgt_epi16_mask(m, _mm512_setzero_si512());
-    _mm512_storeu_si512((__m512i*)out, _mm512_maskz_mov_epi16(pos, m));
-    if (arg) _mm256_storeu_si256((__m256i*)arg, _mm256_mask_mov_epi8(_mm256_set1_epi8(4), pos, which));
-  } else {
-    for (int half = 0; half < 2; ++half) {
-      const __m512 bias = half ? bias1 : bias0;
-      __m512 f[4];
-      __m256i h[4];
-      for (int k = 0; k < 4; ++k) {
-        h[k] = (__m256i)_mm512_cvtneps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][half]), bias));
-        f[k] = widen(h[k]);
-      }
-      __m512 m = f[0];
-      __m256i mh = h[0];
-      __m128i which = _mm_setzero_si128();
-      for (int k = 1; k < 4; ++k) {
-        __mmask16 g = _mm512_cmp_ps_mask(f[k], m, _CMP_GT_OQ) | _mm512_cmp_ps_mask(f[k], f[k], _CMP_UNORD_Q);
-        m = _mm512_mask_mov_ps(m, g, f[k]);
-        mh = _mm256_mask_mov_epi16(mh, g, h[k]);
-        which = _mm_mask_mov_epi8(which, g, _mm_set1_epi8(k));
-      }
-      __mmask16 pos = _mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ);
-      __mmask16 keep = pos | _mm512_cmp_ps_mask(m, m, _CMP_UNORD_Q);
-      _mm256_storeu_si256((__m256i*)(out + half * 16), _mm256_maskz_mov_epi16(keep, mh));
-      if (arg) _mm_storeu_si128((__m128i*)(arg + half * 16), _mm_mask_mov_epi8(_mm_set1_epi8(4), pos, which));
-    }
-  }
 }
 
 // Pb of one image, from its uint8 pixels: bf16(float(p) * float(1/255)), what
@@ -197,10 +128,6 @@ void run(const uint8_t* x, const uint16_t* Wt, const float* bias, uint16_t* out,
   _tile_release();
 }
 
-bool tile_permission() {  // Linux hands out the AMX tile state only on request, once per process
-  static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
-  return ok;
-}
 // ------------------------------------------------------------------------------- weight gradient
 // oneDNN's brgconv_bwd_w of the 8x1 conv over the 16 row-unfolded channels m = c * 8 + j sums, for
 // each kernel row kh, into fp32 tile accumulators that carry over from image to image (never

@@ -35,30 +35,15 @@
 #include <cstring>
 #include <vector>
 
-#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
-#define DQNROBOT_AMX 1
-#include <immintrin.h>
-#include <sys/syscall.h>
-#include <unistd.h>
-#endif
+#include "amx.h"
 
 #ifdef DQNROBOT_AMX
 namespace {
+using namespace dqnrobot_amx;
 constexpr int C = 32, K = 8, OH = 4, OW = 14, IH = 11, IW = 21;
 constexpr int QN = IH * IW, NT = (QN + 15) / 16;  // 231 outputs, 15 tiles
 constexpr int PBASE = 128, PSLOTS = 128;          // padded positions [128, 256) are kept
 constexpr int GROUP = 5;                          // images sharing a weight tile
-
-struct alignas(64) TileConfig {
-  uint8_t palette = 1, start_row = 0, reserved[14] = {};
-  uint16_t colsb[16] = {};
-  uint8_t rows[16] = {};
-};
-
-bool tile_permission() {  // Linux hands out the AMX tile state only on request, once per process
-  static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
-  return ok;
-}
 
 // B tiles: Wt[ky][kx][half][kp][n][e] = W[oc = 2 kp + e][ic = half * 16 + n][ky][kx], from the
 // channels-last weight (oc, ky, kx, ic).
@@ -320,58 +305,6 @@ std::vector<torch::Tensor> weight_grad(torch::Tensor x, torch::Tensor g) {
 namespace forward {
 constexpr int O = 32, PH = 2, PW = 7;
 constexpr int IMG = IH * IW * C;  // bf16 elements per image
-
-inline float bf16_to_float(uint16_t v) { uint32_t u = (uint32_t)v << 16; float f; std::memcpy(&f, &u, 4); return f; }
-inline __m512 widen(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
-
-template <bool FINITE>
-inline void pool32(const float* const s[4][2], __m512 bias0, __m512 bias1, uint16_t* out, uint8_t* arg) {
-  if (FINITE) {
-    __m512i h[4];
-    for (int k = 0; k < 4; ++k)
-      h[k] = (__m512i)_mm512_cvtne2ps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][1]), bias1),
-                                          _mm512_add_ps(_mm512_load_ps(s[k][0]), bias0));
-    const __m512i absmask = _mm512_set1_epi16(0x7fff), inf = _mm512_set1_epi16(0x7f80);
-    const __mmask32 nan = _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[0], absmask), inf) |
-                          _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[1], absmask), inf) |
-                          _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[2], absmask), inf) |
-                          _mm512_cmpgt_epi16_mask(_mm512_and_si512(h[3], absmask), inf);
-    if (__builtin_expect(nan != 0, 0)) { pool32<false>(s, bias0, bias1, out, arg); return; }
-    __m512i m = h[0];
-    __m256i which = _mm256_setzero_si256();
-    for (int k = 1; k < 4; ++k) {
-      __mmask32 g = _mm512_cmpgt_epi16_mask(h[k], m);
-      m = _mm512_max_epi16(m, h[k]);
-      which = _mm256_mask_mov_epi8(which, g, _mm256_set1_epi8(k));
-    }
-    __mmask32 pos = _mm512_cmpgt_epi16_mask(m, _mm512_setzero_si512());
-    _mm512_storeu_si512((__m512i*)out, _mm512_maskz_mov_epi16(pos, m));
-    if (arg) _mm256_storeu_si256((__m256i*)arg, _mm256_mask_mov_epi8(_mm256_set1_epi8(4), pos, which));
-  } else {
-    for (int half = 0; half < 2; ++half) {
-      const __m512 bias = half ? bias1 : bias0;
-      __m512 f[4];
-      __m256i h[4];
-      for (int k = 0; k < 4; ++k) {
-        h[k] = (__m256i)_mm512_cvtneps_pbh(_mm512_add_ps(_mm512_load_ps(s[k][half]), bias));
-        f[k] = widen(h[k]);
-      }
-      __m512 m = f[0];
-      __m256i mh = h[0];
-      __m128i which = _mm_setzero_si128();
-      for (int k = 1; k < 4; ++k) {
-        __mmask16 g = _mm512_cmp_ps_mask(f[k], m, _CMP_GT_OQ) | _mm512_cmp_ps_mask(f[k], f[k], _CMP_UNORD_Q);
-        m = _mm512_mask_mov_ps(m, g, f[k]);
-        mh = _mm256_mask_mov_epi16(mh, g, h[k]);
-        which = _mm_mask_mov_epi8(which, g, _mm_set1_epi8(k));
-      }
-      __mmask16 pos = _mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ);
-      __mmask16 keep = pos | _mm512_cmp_ps_mask(m, m, _CMP_UNORD_Q);
-      _mm256_storeu_si256((__m256i*)(out + half * 16), _mm256_maskz_mov_epi16(keep, mh));
-      if (arg) _mm_storeu_si128((__m128i*)(arg + half * 16), _mm_mask_mov_epi8(_mm_set1_epi8(4), pos, which));
-    }
-  }
-}
 
 // Wt[t][h][kp][n][e] = w[h*16+n][c = 2kp+e][ky][kx], t = ky*8+kx (one tile op per tap, K = 32 channels ascending)
 template <bool FINITE>
