@@ -97,7 +97,7 @@ def _ensure_ninja_on_path() -> None:
 
 
 def _say_if_building(name: str) -> None:
-    # The first build takes ~30 s with nothing on screen (a progress bar would sit at 0): say why.
+    # The first build takes ~40 s with nothing on screen (a progress bar would sit at 0): say why.
     try:
         from torch.utils.cpp_extension import _get_build_directory
 
@@ -106,7 +106,7 @@ def _say_if_building(name: str) -> None:
         return
     if not built:
         print(
-            "dqnrobot: compiling the fast path's CPU kernels (once per machine, ~30 s) ...",
+            "dqnrobot: compiling the fast path's CPU kernels (once per machine, ~40 s) ...",
             file=sys.stderr,
             flush=True,
         )
