@@ -283,25 +283,15 @@ class _FirstLayer(torch.autograd.Function):
         y, argmax = _module.first_layer_fwd(pixels, weight, bias, want_grad)
         if want_grad:
             ctx.save_for_backward(pixels, argmax)
-            ctx.weight_shape = tuple(weight.shape)
         return y
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
         pixels, argmax = ctx.saved_tensors
-        if grad.dtype == torch.bfloat16:
-            # Straight from the pooled gradient and the argmax, in oneDNN's order of the sums:
-            # the bits of the two steps below (first_layer_amx.cpp).
-            grad_weight, grad_bias = _module.first_layer_wgrad(pixels, grad, argmax)
-            return None, grad_weight, grad_bias
-        _, _, height, width = pixels.shape
-        kh, kw = ctx.weight_shape[2:]
-        # The conv output's gradient, from the pooled one and the argmax, as _PoolReLU.backward;
-        # then the weight gradient as _FirstConv.backward: the same operators on the same bits.
-        grad_conv = _module.pool_relu_bwd(grad, argmax, height - kh + 1, width - kw + 1)
-        grad_weight, grad_bias = _first_conv_weight_grad(
-            grad_conv, pixels, ctx.weight_shape, _AMX_SCALE
-        )
+        # Straight from the pooled gradient (bf16, as the bf16 output makes autograd hand it)
+        # and the argmax, in oneDNN's order of the sums: the bits of pool_relu_bwd followed by
+        # _first_conv_weight_grad (first_layer_amx.cpp).
+        grad_weight, grad_bias = _module.first_layer_wgrad(pixels, grad, argmax)
         return None, grad_weight, grad_bias
 
 
@@ -448,7 +438,6 @@ def _rmsprop_matches_torch() -> bool:
     param = torch.randn(n, generator=g)
     square_avg = torch.rand(n, generator=g) * torch.logspace(-30, 20, n)
     square_avg[:100] = 0.0
-    mine_p, mine_s = param.clone(), square_avg.clone()
     opt = torch.optim.RMSprop([param.requires_grad_(True)], lr=0.00025, alpha=0.95, eps=0.01)
     for step in range(3):
         grad = torch.randn(n, generator=g) * torch.logspace(-12, 6, n)

@@ -70,7 +70,6 @@ inline void interleave_pixels(const uint8_t* img, uint32_t (*Pb)[64]) {
   }
 }
 
-template <bool FINITE>
 void run(const uint8_t* x, const uint16_t* Wt, const float* bias, uint16_t* out, uint8_t* arg, int64_t B) {
   const TileConfig cfg16 = make_config(16), cfg10 = make_config(10);
   alignas(64) uint32_t Pb[H][64];
@@ -86,7 +85,7 @@ void run(const uint8_t* x, const uint16_t* Wt, const float* bias, uint16_t* out,
     for (int k = 0; k < 4; ++k)
       for (int half = 0; half < 2; ++half) s[k][half] = c[(k >> 1) * 2 + half][2 * i + (k & 1)];
     const int64_t off = pending_off + i * O;
-    pool32<FINITE>(s, bias0, bias1, out + off, arg ? arg + off : nullptr);
+    pool32(s, bias0, bias1, out + off, arg ? arg + off : nullptr);
   };
   for (int64_t b = 0; b < B; ++b) {
     interleave_pixels(x + b * C * H * W, Pb);
@@ -233,13 +232,7 @@ std::vector<torch::Tensor> first_layer_fwd(torch::Tensor pixels, torch::Tensor w
   const uint16_t* wp = (const uint16_t*)w.data_ptr();
   const uint16_t* bp = (const uint16_t*)bb.data_ptr();
   alignas(64) float bias_f[O];
-  float bias_max = 0.f, weight_max = 0.f;
-  bool finite = true;
-  for (int n = 0; n < O; ++n) {
-    bias_f[n] = bf16_to_float(bp[n]);
-    finite &= std::isfinite(bias_f[n]);
-    bias_max = std::max(bias_max, std::fabs(bias_f[n]));
-  }
+  for (int n = 0; n < O; ++n) bias_f[n] = bf16_to_float(bp[n]);
   // B tiles in VNNI pairs: Wt[ky][half][p][n][e] = w[half * 16 + n][c = e][ky][kx = p], i.e. the
   // K order (kx, c) of the A rows.
   alignas(64) uint16_t Wt[K * 2 * 8 * 16 * 2];
@@ -247,21 +240,14 @@ std::vector<torch::Tensor> first_layer_fwd(torch::Tensor pixels, torch::Tensor w
     for (int kx = 0; kx < K; ++kx)
       for (int c = 0; c < C; ++c)
         for (int n = 0; n < O; ++n) {
-          const uint16_t v = wp[((n * C + c) * K + ky) * K + kx];
-          const float f = bf16_to_float(v);
-          finite &= std::isfinite(f);
-          weight_max = std::max(weight_max, std::fabs(f));
-          Wt[(((ky * 2 + n / 16) * 8 + kx) * 16 + n % 16) * 2 + c] = v;
+          Wt[(((ky * 2 + n / 16) * 8 + kx) * 16 + n % 16) * 2 + c] = wp[((n * C + c) * K + ky) * K + kx];
         }
-  // |sum| <= 128 * max|w| (pixels <= 1) + max|b|: far from overflow, the int16 shortcut is exact.
-  const bool fast = finite && 128.0 * weight_max + bias_max < 1e37;
   const int64_t B = pixels.size(0);
   auto out = torch::empty({B, O, PH, PW},
                           torch::dtype(torch::kBFloat16).memory_format(at::MemoryFormat::ChannelsLast));
   torch::Tensor arg;
   if (want_argmax) arg = torch::empty({B, PH, PW, O}, torch::dtype(torch::kUInt8));
-  (fast ? run<true> : run<false>)(pixels.data_ptr<uint8_t>(), Wt, bias_f, (uint16_t*)out.data_ptr(),
-                                  want_argmax ? arg.data_ptr<uint8_t>() : nullptr, B);
+  run(pixels.data_ptr<uint8_t>(), Wt, bias_f, (uint16_t*)out.data_ptr(), want_argmax ? arg.data_ptr<uint8_t>() : nullptr, B);
   return {out, arg};
 #else
   TORCH_CHECK(false, "built without AMX (this CPU or compiler lacks AMX-BF16)");

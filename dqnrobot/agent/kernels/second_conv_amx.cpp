@@ -307,7 +307,6 @@ constexpr int O = 32, PH = 2, PW = 7;
 constexpr int IMG = IH * IW * C;  // bf16 elements per image
 
 // Wt[t][h][kp][n][e] = w[h*16+n][c = 2kp+e][ky][kx], t = ky*8+kx (one tile op per tap, K = 32 channels ascending)
-template <bool FINITE>
 void run(const uint16_t* x, const uint16_t* Wt, const float* bias, uint16_t* out, uint8_t* arg, int64_t B) {
   TileConfig cfg;
   for (int t = 0; t < 6; ++t) { cfg.rows[t] = OW; cfg.colsb[t] = 64; }  // 14 output columns x 16 ch / A: 14 x 32 K
@@ -364,7 +363,7 @@ void run(const uint16_t* x, const uint16_t* Wt, const float* bias, uint16_t* out
         for (int k = 0; k < 4; ++k)
           for (int hh = 0; hh < 2; ++hh) s[k][hh] = acc[hh][2 * py + (k >> 1)][2 * px + (k & 1)];
         const int64_t off = ((b * PH + py) * PW + px) * O;
-        pool32<FINITE>(s, bias0, bias1, out + off, arg ? arg + off : nullptr);
+        pool32(s, bias0, bias1, out + off, arg ? arg + off : nullptr);
       }
   }
   _tile_release();
@@ -446,7 +445,7 @@ std::vector<torch::Tensor> second_layer_fwd(torch::Tensor x, torch::Tensor weigh
   torch::Tensor arg;
   if (want_argmax) arg = torch::empty({B, PH, PW, O}, torch::dtype(torch::kUInt8));
   if (B > 0)
-    run<true>((const uint16_t*)x.data_ptr(), Wt, bias_f, (uint16_t*)out.data_ptr(),
+    run((const uint16_t*)x.data_ptr(), Wt, bias_f, (uint16_t*)out.data_ptr(),
                                     want_argmax ? arg.data_ptr<uint8_t>() : nullptr, B);
   return {out, arg};
 #else
