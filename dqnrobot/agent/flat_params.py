@@ -49,6 +49,31 @@ class FlatParameters:
             self._offsets.append(offset)
             offset += p.numel()
         self.data.grad = self.grad
+        self._bf16: torch.Tensor | None = None  # see bf16()
+        self._bf16_views: list[torch.Tensor] = []
+        self._bf16_version: tuple[int, ...] = ()
+
+    def bf16(self) -> list[torch.Tensor]:
+        """The parameters cast to bfloat16, in their order, shapes and strides: views of one flat
+        bf16 copy, recast only when some parameter was written since the last call.
+
+        Each value is the parameter's ``.to(torch.bfloat16)``, bit for bit (one cast of the flat
+        tensor rounds every element the same way). "Written" is read off autograd's version
+        counters, which every in-place operator bumps: the flat tensor's (``optimizer.step``, the
+        one-pass RMSProp kernel) and each parameter's own (``load_state_dict`` writes through
+        the parameters, whose counters are not the flat tensor's).
+        """
+        if self._bf16 is None:
+            self._bf16 = torch.empty(self.data.shape, dtype=torch.bfloat16, device=self.data.device)
+            self._bf16_views = [
+                self._bf16.as_strided(p.size(), p.stride(), offset)
+                for p, offset in zip(self.params, self._offsets, strict=True)
+            ]
+        version = (self.data._version, *(p._version for p in self.params))
+        if self._bf16_version != version:
+            self._bf16.copy_(self.data)
+            self._bf16_version = version
+        return self._bf16_views
 
     def zero_grad(self) -> None:
         """Zero every parameter's gradient (one operator call)."""

@@ -138,6 +138,12 @@ def available() -> bool:
     return _load() is not None
 
 
+def kernels() -> Any:
+    """The compiled extension module (its functions are the kernels named in the module
+    docstring); None where it is not built (``available()``)."""
+    return _load()
+
+
 def amx_available() -> bool:
     """True when ``first_layer`` runs in one AMX pass here: the kernels are built, the CPU and the
     compiler have AMX-BF16 and the OS grants this process the tile state."""

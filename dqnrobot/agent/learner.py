@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dqnrobot.agent import backprop
 from dqnrobot.agent.flat_params import FlatParameters
 from dqnrobot.agent.fused import rmsprop_step
 from dqnrobot.agent.network import PRECISIONS, QNetwork
@@ -68,6 +69,9 @@ class DQNLearner:
         updates: minibatch updates done so far.
         cache: the ``TargetValueCache``; None with ``target_cache=False``, fp32 or CUDA.
         flat: the ``FlatParameters`` whose views ``online``'s parameters and gradients are.
+        by_hand: True where the update's gradients and the online network's forward are
+            computed by ``agent/backprop.py`` (the bf16 fast path on a CPU with AMX) instead of
+            autograd and the module: the same numbers, less overhead.
     """
 
     def __init__(
@@ -112,6 +116,7 @@ class DQNLearner:
             eps=config.rmsprop_eps,
         )
         self.updates = 0
+        self.by_hand = backprop.available(self.online)
         exact = config.precision == "bf16" and self.device.type == "cpu"
         self.cache = (
             TargetValueCache(config.replay_capacity, NUM_ACTIONS)
@@ -138,8 +143,15 @@ class DQNLearner:
         """
         module = self._net(net)
         x, single = self._state_tensor(obs)
-        q = module(x).float().cpu().numpy()
+        q = self._forward(module, x).cpu().numpy()
         return q[0] if single else q
+
+    def _forward(self, module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        # The online network by hand where it can be (agent/backprop.py): no autocast casts, the
+        # bf16 weights are cast once per update. Any other network through its module.
+        if module is self.online and self.by_hand and x.dtype == torch.uint8:
+            return backprop.forward(self.flat.bf16(), x)[0]
+        return module(x).float()
 
     def _net(self, net: str) -> nn.Module:
         if net == "target":
@@ -211,33 +223,20 @@ class DQNLearner:
         else:
             next_q_target = self.target(next_obs).float()
         if self.double_dqn:
-            best = self.online(next_obs).argmax(dim=1, keepdim=True)
+            best = self._forward(self.online, next_obs).argmax(dim=1, keepdim=True)
             next_value = next_q_target.gather(1, best).squeeze(1)
         else:
             next_value = next_q_target.max(dim=1).values
         return rewards + self.gamma * (1.0 - dones) * next_value
 
-    def _loss(
-        self,
-        obs: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_obs: torch.Tensor,
-        dones: torch.Tensor,
-        ids: np.ndarray | None = None,
-        memory: ReplayMemory | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The loss of one minibatch and Q(s, .) of its states (for the max-Q statistic)."""
-        y = self.td_target(rewards, next_obs, dones, ids, memory)
-        q_all = self.online(obs).float()
+    def _loss(self, q_all: torch.Tensor, actions: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The minibatch loss of Q(s, .) ``q_all`` at the ``actions`` taken against targets ``y``."""
         q_taken = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
         if self.loss_name == "mse":
-            loss = F.mse_loss(q_taken, y)
-        else:
-            # Huber with delta 1 is the "error clipping" of Mnih et al. (2015): the gradient of
-            # the squared error with (y - Q) clipped to [-1, 1].
-            loss = F.smooth_l1_loss(q_taken, y, beta=1.0)
-        return loss, q_all
+            return F.mse_loss(q_taken, y)
+        # Huber with delta 1 is the "error clipping" of Mnih et al. (2015): the gradient of the
+        # squared error with (y - Q) clipped to [-1, 1].
+        return F.smooth_l1_loss(q_taken, y, beta=1.0)
 
     def update(self, batch: Batch, memory: ReplayMemory | None = None) -> tuple[float, float]:
         """One RMSProp step on one minibatch (Fig. 2: one per action step after the warm-up).
@@ -253,11 +252,23 @@ class DQNLearner:
             batch of max_a Q(s_j, a) of the online network (the usual DQN health signal).
         """
         obs, actions, rewards, next_obs, dones = self._batch_tensors(batch)
-        ids = batch.transition_ids
-        loss, q_all = self._loss(obs, actions, rewards, next_obs, dones, ids, memory)
+        y = self.td_target(rewards, next_obs, dones, batch.transition_ids, memory)
+        self.flat.check()  # every .grad still a view of the flat gradient that RMSProp reads
         self.flat.zero_grad()
-        loss.backward()
-        self.flat.check()
+        if self.by_hand:
+            # The same forward, loss and gradients as autograd's below, written out
+            # (agent/backprop.py); autograd's AccumulateGrad adds them into the zeroed .grad too.
+            weights = self.flat.bf16()
+            q_all, tape = backprop.forward(weights, obs, tape=True)
+            loss = self._loss(q_all, actions, y)
+            grad_q = backprop.loss_grad(self.loss_name, q_all, actions, y)
+            grads = backprop.backward(weights, tape, grad_q)
+            for p, grad in zip(self.flat.params, grads, strict=True):
+                p.grad.add_(grad)
+        else:
+            q_all = self.online(obs).float()
+            loss = self._loss(q_all, actions, y)
+            loss.backward()  # accumulates in place into the zeroed views
         # optimizer.step(), in one pass where a kernel reproduces its bits (agent/fused.py)
         rmsprop_step(self.optimizer)
         self.updates += 1

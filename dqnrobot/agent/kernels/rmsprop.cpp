@@ -148,10 +148,14 @@ static void rmsprop_step_impl(torch::Tensor param, torch::Tensor grad, torch::Te
 }
 
 // param, grad, square_avg: fp32 contiguous CPU, same numel; param and square_avg updated in place.
-// (torch's state["step"] += 1 is left to the caller.)
+// (torch's state["step"] += 1 is left to the caller.) Their version counters are bumped as an
+// in-place ATen op would: whoever keeps something derived from the parameters (the learner's
+// bf16 copy, FlatParameters.bf16) sees the write.
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
                          double lr, double alpha, double eps) {
   rmsprop_step_impl(param, grad, square_avg, lr, alpha, eps, 0);
+  param.unsafeGetTensorImpl()->bump_version();
+  square_avg.unsafeGetTensorImpl()->bump_version();
 }
 
 // True when this build can run rmsprop_step: torch's MKL sqrt is there to reproduce.

@@ -1,0 +1,127 @@
+"""The update written out by hand (agent/backprop.py) is autograd's update, bit for bit: a learner
+trained each way on the same minibatches keeps the same losses, weights, optimiser state and
+Q-values, and the network's forward by hand is the module's forward."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dqnrobot.agent import backprop, fused
+from dqnrobot.agent.learner import DQNLearner
+from dqnrobot.agent.network import QNetwork
+from dqnrobot.bench.train import _random_memory
+from dqnrobot.config import Config, load_config
+
+amx_only = pytest.mark.skipif(
+    not fused.amx_available(), reason="the update by hand needs the AMX kernels"
+)
+
+
+def _bits(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().contiguous().view(torch.int32 if t.dtype == torch.float32 else torch.int16)
+
+
+def _pair(config: Config, monkeypatch: pytest.MonkeyPatch) -> tuple[DQNLearner, DQNLearner]:
+    hand = DQNLearner(config, seed=3)
+    monkeypatch.setattr(backprop, "ENABLED", False)
+    auto = DQNLearner(config, seed=3)
+    monkeypatch.setattr(backprop, "ENABLED", True)
+    assert hand.by_hand and not auto.by_hand
+    return hand, auto
+
+
+@amx_only
+@pytest.mark.parametrize(
+    ("loss", "double_dqn", "batch_size"),
+    [("mse", False, 32), ("huber", False, 32), ("mse", True, 32), ("mse", False, 1)],
+)
+def test_by_hand_trains_like_autograd_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch, loss: str, double_dqn: bool, batch_size: int
+) -> None:
+    config = dataclasses.replace(load_config("method-d"), loss=loss, double_dqn=double_dqn)
+    hand, auto = _pair(config, monkeypatch)
+    memory = _random_memory(2_000, 600)
+    probe = memory.sample(8).obs
+    rng_hand, rng_auto = np.random.default_rng(0), np.random.default_rng(0)
+    for i in range(150):
+        if i % 50 == 0:  # new target: the cache fills the whole memory again
+            hand.sync_target()
+            auto.sync_target()
+        batch = memory.sample(batch_size)
+        assert hand.update(batch, memory) == auto.update(batch, memory)
+        assert torch.equal(_bits(hand.flat.data), _bits(auto.flat.data))
+        # the next act reads the weights this update wrote (the bf16 copy follows them)
+        state = batch.obs[0]
+        assert np.array_equal(hand.q_values(state, "online"), auto.q_values(state, "online"))
+        assert hand.act(state, 0.2, rng_hand) == auto.act(state, 0.2, rng_auto)
+    sq_hand = hand.optimizer.state[hand.flat.data]["square_avg"]
+    sq_auto = auto.optimizer.state[auto.flat.data]["square_avg"]
+    assert torch.equal(_bits(sq_hand), _bits(sq_auto))
+    for net in ("online", "target"):
+        assert np.array_equal(hand.q_values(probe, net), auto.q_values(probe, net))
+    # the weights really moved, so the comparison means something
+    assert not torch.equal(hand.flat.data, DQNLearner(config, seed=3).flat.data)
+
+
+@amx_only
+@pytest.mark.parametrize("batch", [1, 7, 32, 128])
+def test_the_forward_by_hand_is_the_modules_forward(batch: int) -> None:
+    from dqnrobot.agent.flat_params import FlatParameters
+
+    torch.manual_seed(batch)
+    net = QNetwork(precision="bf16")
+    with torch.no_grad():  # weights of a trained network's spread, not just the initial ones
+        for p in net.parameters():
+            p.mul_(1.0 + torch.rand_like(p))
+    flat = FlatParameters(net)
+    x = torch.randint(0, 256, (batch, 2, 30, 50), dtype=torch.uint8)
+    q, tape = backprop.forward(flat.bf16(), x)
+    with torch.no_grad():
+        want = net(x)
+    assert tape is None and q.dtype == torch.float32 and q.shape == (batch, 4)
+    assert torch.equal(_bits(q), _bits(want))
+
+
+def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
+    from dqnrobot.agent.flat_params import FlatParameters
+
+    torch.manual_seed(0)
+    net = QNetwork(precision="bf16")
+    flat = FlatParameters(net)
+
+    def same() -> bool:
+        return all(
+            torch.equal(_bits(c), _bits(p.detach().to(torch.bfloat16)))
+            and c.stride() == p.stride()
+            for c, p in zip(flat.bf16(), net.parameters(), strict=True)
+        )
+
+    assert same()
+    # load_state_dict writes through the parameters
+    net.load_state_dict({k: v + 0.25 for k, v in net.state_dict().items()})
+    assert same()
+    # torch's optimiser writes the flat tensor
+    optimizer = torch.optim.RMSprop([flat.data], lr=0.1)
+    flat.grad.normal_()
+    optimizer.step()
+    assert same()
+    # so does the one-pass kernel, which bumps the version counter as ATen's in-place ops do
+    if fused.rmsprop_available():
+        before = flat.data._version
+        fused.rmsprop_step(optimizer)
+        assert flat.data._version > before
+        assert same()
+
+
+def test_by_hand_only_where_the_amx_kernels_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    paper = load_config("method-d")
+    assert not DQNLearner(dataclasses.replace(paper, precision="fp32"), seed=0).by_hand
+    monkeypatch.setattr(backprop, "ENABLED", False)
+    assert not DQNLearner(paper, seed=0).by_hand
+    monkeypatch.setattr(backprop, "ENABLED", True)
+    monkeypatch.setattr(fused, "AMX_ENABLED", False)
+    assert not DQNLearner(paper, seed=0).by_hand
+    monkeypatch.setattr(fused, "AMX_ENABLED", True)
+    assert DQNLearner(paper, seed=0).by_hand == fused.amx_available()
