@@ -93,8 +93,7 @@ def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
 
     def same() -> bool:
         return all(
-            torch.equal(_bits(c), _bits(p.detach().to(torch.bfloat16)))
-            and c.stride() == p.stride()
+            torch.equal(_bits(c), _bits(p.detach().to(torch.bfloat16))) and c.stride() == p.stride()
             for c, p in zip(flat.bf16(), net.parameters(), strict=True)
         )
 

@@ -134,9 +134,7 @@ def loss_grad(
 
 
 @torch.no_grad()
-def backward(
-    weights: list[torch.Tensor], tape: Tape, grad_q: torch.Tensor
-) -> list[torch.Tensor]:
+def backward(weights: list[torch.Tensor], tape: Tape, grad_q: torch.Tensor) -> list[torch.Tensor]:
     """The eight parameters' gradients (bf16, in ``parameters()`` order) for the float32 gradient
     ``grad_q`` of the Q-values that ``forward(weights, ..., tape=True)`` gave with ``tape``."""
     _, _, w2, _, w3, _, w4, _ = weights

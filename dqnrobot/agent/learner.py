@@ -230,7 +230,7 @@ class DQNLearner:
         return rewards + self.gamma * (1.0 - dones) * next_value
 
     def _loss(self, q_all: torch.Tensor, actions: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """The minibatch loss of Q(s, .) ``q_all`` at the ``actions`` taken against targets ``y``."""
+        """The minibatch loss of Q(s, .) ``q_all`` at the ``actions`` taken, against targets y."""
         q_taken = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
         if self.loss_name == "mse":
             return F.mse_loss(q_taken, y)
