@@ -346,3 +346,55 @@ def test_second_layer_in_one_amx_pass_is_the_same_bits(
     for a, c in zip(*runs, strict=True):
         assert a.shape == c.shape and torch.equal(a.view(torch.int16), c.view(torch.int16))
     assert runs[0][0].shape == (batch, 32, 2, 7) and (runs[0][0] > 0).any()
+
+
+# ---------------------------------------------------------------------------- linear layers
+def _mixed_bf16(shape: tuple[int, ...], g: torch.Generator, sparse: bool = False) -> torch.Tensor:
+    """bf16 values of mixed magnitudes per row and column (1e-6 .. 1e6), signs, 10 % exact zeros;
+    ``sparse``: a ReLU output's look (no negatives, 30 % of rows mostly zero)."""
+    x = torch.randn(shape, generator=g)
+    rows = torch.randint(-3, 4, (shape[0], 1), generator=g).float()
+    cols = torch.randint(-3, 4, (1, shape[1]), generator=g).float()
+    x = x * 10 ** (rows + cols)
+    x[torch.rand(shape, generator=g) < 0.1] = 0
+    if sparse:
+        x = x.clamp(min=0)
+        mostly_zero = torch.rand(shape[0], generator=g) < 0.3
+        x[(torch.rand(shape, generator=g) < 0.8) & mostly_zero[:, None]] = 0
+    return x.to(torch.bfloat16)
+
+
+def _same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a.shape == b.shape and torch.equal(a.view(torch.int16), b.view(torch.int16))
+
+
+@amx_only
+@pytest.mark.parametrize(
+    ("m", "k", "n"),
+    [(32, 448, 256), (1, 448, 256), (7, 448, 256), (128, 448, 256), (32, 256, 4), (1, 256, 4)]
+    + [(128, 256, 4), (5, 37, 19), (33, 7, 3)],
+)
+def test_linear_forward_on_amx_is_addmm_bit_for_bit(m: int, k: int, n: int) -> None:
+    kernels = fused.kernels()
+    for seed in range(4):
+        g = torch.Generator().manual_seed(seed)
+        x, w = _mixed_bf16((m, k), g, sparse=seed % 2 == 1), _mixed_bf16((n, k), g)
+        bias = (torch.randn(n, generator=g) * 10.0 ** torch.randint(-3, 4, (n,), generator=g)).to(
+            torch.bfloat16
+        )
+        assert _same_bits(kernels.linear_fwd(x, w, bias), torch.addmm(bias, x, w.t()))
+
+
+@amx_only
+@pytest.mark.parametrize(
+    ("m", "n", "k"),
+    [(32, 4, 256), (32, 256, 448), (1, 256, 448), (7, 4, 256), (128, 256, 448), (33, 5, 17)],
+)
+def test_linear_gradients_on_amx_are_mm_bit_for_bit(m: int, n: int, k: int) -> None:
+    kernels = fused.kernels()
+    for seed in range(4):
+        g = torch.Generator().manual_seed(seed)
+        grad = _mixed_bf16((m, n), g, sparse=seed % 2 == 1)
+        x, w = _mixed_bf16((m, k), g), _mixed_bf16((n, k), g)
+        assert _same_bits(kernels.mm_tn(grad, x), grad.t().mm(x))  # the weight gradient
+        assert _same_bits(kernels.mm_nn(grad, w), grad.mm(w))  # the input gradient

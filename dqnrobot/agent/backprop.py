@@ -98,9 +98,10 @@ def forward(
     h2, argmax2 = kernels.second_layer_fwd(h1, w2, b2, tape)
     # flatten(1) of the NHWC tensor copies it into NCHW order, as in QNetwork._fast_forward
     x3 = h2.flatten(1)
-    # aten::linear of a 2-D input with a bias is addmm(bias, input, weight.t())
-    h3 = torch.relu(torch.addmm(b3, x3, w3.t()))
-    q = torch.addmm(b4, h3, w4.t()).float()
+    # aten::linear of a 2-D input with a bias is addmm(bias, input, weight.t()); linear_fwd
+    # gives its bits (kernels/linear_amx.cpp)
+    h3 = torch.relu(kernels.linear_fwd(x3, w3, b3))
+    q = kernels.linear_fwd(h3, w4, b4).float()
     if not tape:
         return q, None
     return q, Tape(pixels, argmax1, h1, argmax2, h2.shape, x3, h3)
@@ -140,11 +141,12 @@ def backward(weights: list[torch.Tensor], tape: Tape, grad_q: torch.Tensor) -> l
     _, _, w2, _, w3, _, w4, _ = weights
     kernels = fused.kernels()
     gq = grad_q.to(torch.bfloat16)  # the backward of q.float()
-    # addmm(b, x, w.t()): d b = grad summed to b's shape, d w = (grad.t() @ x) (the weight is
-    # the transpose of a row-major tensor, so autograd takes this order), d x = grad @ w
-    gw4, gb4, gh3 = gq.t().mm(tape.h3), gq.sum(0), gq.mm(w4)
+    # addmm(b, x, w.t()): d b = grad summed to b's shape, d w = grad.t() @ x (the weight is the
+    # transpose of a row-major tensor, so autograd takes this order), d x = grad @ w; mm_tn and
+    # mm_nn give those products' bits (kernels/linear_amx.cpp)
+    gw4, gb4, gh3 = kernels.mm_tn(gq, tape.h3), gq.sum(0), kernels.mm_nn(gq, w4)
     gz3 = torch.ops.aten.threshold_backward(gh3, tape.h3, 0)  # relu's backward
-    gw3, gb3, gx3 = gz3.t().mm(tape.x3), gz3.sum(0), gz3.mm(w3)
+    gw3, gb3, gx3 = kernels.mm_tn(gz3, tape.x3), gz3.sum(0), kernels.mm_nn(gz3, w3)
     conv2_hw = (tape.h1.shape[2] - w2.shape[2] + 1, tape.h1.shape[3] - w2.shape[3] + 1)
     gc2 = kernels.pool_relu_bwd(gx3.view(tape.h2_shape), tape.argmax2, *conv2_hw)
     gh1 = kernels.second_conv_input_grad(gc2, w2)

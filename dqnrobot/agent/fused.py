@@ -43,7 +43,13 @@ import torch.nn.functional as F
 _KERNELS = Path(__file__).with_name("kernels")
 _SOURCES = [
     _KERNELS / n
-    for n in ("fast_path.cpp", "first_layer_amx.cpp", "second_conv_amx.cpp", "rmsprop.cpp")
+    for n in (
+        "fast_path.cpp",
+        "first_layer_amx.cpp",
+        "second_conv_amx.cpp",
+        "linear_amx.cpp",
+        "rmsprop.cpp",
+    )
 ]
 #: False: never build or use the kernels (``DQNROBOT_FUSED=0``; tests switch it to compare).
 ENABLED = os.environ.get("DQNROBOT_FUSED", "1") != "0"

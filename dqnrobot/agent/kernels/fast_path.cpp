@@ -22,6 +22,8 @@
 //    second convolution with its pool and ReLU, and its gradients, AMX.
 //
 // 5. rmsprop_step (rmsprop.cpp): torch.optim.RMSprop's step over the flat parameters in one pass.
+//
+// 6. linear_fwd, mm_tn, mm_nn (linear_amx.cpp): the fully connected layers' matrix products, AMX.
 #include <torch/extension.h>
 #include <cstdint>
 #include <cstring>
@@ -184,6 +186,10 @@ torch::Tensor second_conv_input_grad(torch::Tensor grad_out, torch::Tensor weigh
 std::vector<torch::Tensor> second_conv_weight_grad(torch::Tensor x, torch::Tensor grad_out);
 std::vector<torch::Tensor> second_layer_fwd(torch::Tensor x, torch::Tensor weight, torch::Tensor bias,
                                             bool want_argmax);
+// linear_amx.cpp
+torch::Tensor linear_fwd(torch::Tensor x, torch::Tensor W, torch::Tensor bias);
+torch::Tensor mm_tn(torch::Tensor g, torch::Tensor h);
+torch::Tensor mm_nn(torch::Tensor g, torch::Tensor W);
 // rmsprop.cpp
 bool rmsprop_ready();
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg, double lr, double alpha,
@@ -196,6 +202,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("second_conv_input_grad", &second_conv_input_grad, "input gradient of the second conv, AMX");
   m.def("second_conv_weight_grad", &second_conv_weight_grad, "weight and bias gradients of the second conv, AMX");
   m.def("second_layer_fwd", &second_layer_fwd, "pool_relu(conv2) bf16 NHWC + argmax, AMX");
+  m.def("linear_fwd", &linear_fwd, "addmm(bias, x, W.t()) of bf16 (M, K), (N, K), (N,), AMX");
+  m.def("mm_tn", &mm_tn, "g.t().mm(h) of bf16 (M, N), (M, K), AMX");
+  m.def("mm_nn", &mm_nn, "g.mm(W) of bf16 (M, N), (N, K), AMX");
   m.def("rmsprop_ready", &rmsprop_ready, "whether rmsprop_step can reproduce torch's sqrt here");
   m.def("rmsprop_step", &rmsprop_step, "torch's RMSprop step in one pass, in place");
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
