@@ -6,7 +6,10 @@ weights to bf16 on every forward and their gradients back, accumulating into ``.
 an eighth of an update, ~0.6 of ~4.9 ms (docs/choices/speed.md). The arithmetic is unchanged:
 each gradient below is the formula autograd applies to that operator (torch's derivatives.yaml),
 called with the same arguments in the same memory layouts, so every number is the same bits
-(tests/test_backprop.py trains a learner each way, side by side).
+(tests/test_backprop.py trains a learner each way, side by side). The fully connected layers'
+products are AMX kernels with oneDNN's bits too (kernels/linear_amx.cpp), as the convolutions'
+already were; together with them the update went from ~3.9 to ~3.3 ms and a greedy action from
+~0.32 to ~0.07 ms (A/B in one process).
 
     forward (bf16, channels-last)              backward, in reverse
     h1 = pool_relu(conv1(pixels / 255))        gw1, gb1 = first_layer_wgrad(pixels, gh1, argmax1)

@@ -16,7 +16,11 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
     rmsprop_step(optimizer)      ``optimizer.step()`` of the learner's RMSprop over its one flat
                                  tensor, in one pass (kernels/rmsprop.cpp)
 
-The kernels (kernels/fast_path.cpp, kernels/first_layer_amx.cpp) are compiled with
+``kernels()`` hands out the compiled module itself; agent/backprop.py calls its AMX kernels
+directly, among them the fully connected layers' matrix products (kernels/linear_amx.cpp:
+``linear_fwd``, ``mm_tn``, ``mm_nn``, the bits of ``addmm`` / ``mm``).
+
+The kernels (kernels/fast_path.cpp and the files beside it) are compiled with
 ``torch.utils.cpp_extension`` the first time a process needs them (~40 s, then cached by torch
 under ``TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``). Where that cannot
 happen (no C++ compiler, a CUDA tensor, or ``DQNROBOT_FUSED=0`` in the environment) the plain
