@@ -46,8 +46,15 @@ def _faults_per_update(keep: bool) -> float:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt only")
 def test_updates_reuse_their_memory() -> None:
-    plain, kept = _faults_per_update(False), _faults_per_update(True)
-    # measured: ~580-600 page faults per update with glibc's defaults, ~16-24 with the thresholds
+    kept = _faults_per_update(True)
+    # glibc's defaults: 250-930 page faults per update in most runs, but its dynamic mmap
+    # threshold sometimes settles early (62 once in ten runs, fourth session), so the contrast
+    # takes the most of up to three runs; with the thresholds 1-27 in every run.
+    plain = 0.0
+    for _ in range(3):
+        plain = max(plain, _faults_per_update(False))
+        if plain > 100:
+            break
     assert kept < 100 < plain
 
 

@@ -124,3 +124,58 @@ def test_by_hand_only_where_the_amx_kernels_run(monkeypatch: pytest.MonkeyPatch)
     assert not DQNLearner(paper, seed=0).by_hand
     monkeypatch.setattr(fused, "AMX_ENABLED", True)
     assert DQNLearner(paper, seed=0).by_hand == fused.amx_available()
+
+
+@pytest.mark.skipif(not fused.rmsprop_available(), reason="the one-pass RMSProp is not used here")
+def test_the_one_pass_step_from_bf16_gradients_is_add_then_step_then_cast() -> None:
+    from dqnrobot.agent.flat_params import FlatParameters
+
+    def setup() -> tuple[FlatParameters, torch.optim.Optimizer]:
+        torch.manual_seed(0)
+        net = QNetwork(precision="bf16")
+        flat = FlatParameters(net)
+        with torch.no_grad():  # awkward weights: denormals, exact zeros of both signs
+            flat.data[:50] = 1e-39
+            flat.data[50:60] = -0.0
+            flat.data[60:70] = 0.0
+        opt = torch.optim.RMSprop([flat.data], lr=0.00025, alpha=0.95, eps=0.01)
+        flat.grad.normal_(generator=torch.Generator().manual_seed(1))
+        opt.step()  # torch makes its state
+        return flat, opt
+
+    g = torch.Generator().manual_seed(2)
+    grads = []
+    for p in setup()[0].params:
+        grad = torch.randn(p.shape, generator=g) * 10.0 ** torch.randint(
+            -8, 3, p.shape, generator=g
+        )
+        grad.view(-1)[:5] = -0.0  # AccumulateGrad's 0 + (-0) is +0
+        grad.view(-1)[5:10] = 0.0
+        grads.append(grad.to(torch.bfloat16).contiguous(memory_format=_layout(p)))
+    one, opt_one = setup()
+    fused.rmsprop_step_from_grads(opt_one, one, grads)
+    assert one._bf16_version == one._version()  # the one pass ran: it wrote the bf16 copy too
+    ref, opt_ref = setup()
+    ref.zero_grad()
+    for p, grad in zip(ref.params, grads, strict=True):
+        p.grad.add_(grad)
+    opt_ref.step()
+    assert torch.equal(_bits(one.data), _bits(ref.data))
+    assert torch.equal(_bits(one.grad), _bits(ref.grad))
+    assert (one.grad.view(torch.int32) == torch.tensor(-0.0).view(torch.int32)).sum() == 0
+    sq_one, sq_ref = (o.state[f.data]["square_avg"] for o, f in ((opt_one, one), (opt_ref, ref)))
+    assert torch.equal(_bits(sq_one), _bits(sq_ref))
+    # the bf16 copy the pass wrote is the cast of the new weights, and bf16() hands it out as is
+    assert torch.equal(_bits(one.bf16_buffer()), _bits(ref.data.to(torch.bfloat16)))
+    written = one.bf16_buffer().clone()
+    assert all(
+        torch.equal(_bits(c), _bits(p.detach().to(torch.bfloat16)))
+        for c, p in zip(one.bf16(), one.params, strict=True)
+    )
+    assert torch.equal(one.bf16_buffer(), written)
+
+
+def _layout(p: torch.Tensor) -> torch.memory_format:
+    return (
+        torch.channels_last if p.dim() == 4 and not p.is_contiguous() else torch.contiguous_format
+    )

@@ -53,6 +53,29 @@ class FlatParameters:
         self._bf16_views: list[torch.Tensor] = []
         self._bf16_version: tuple[int, ...] = ()
 
+    @property
+    def offsets(self) -> list[int]:
+        """Where each parameter's view starts in the flat tensors, in parameter order."""
+        return list(self._offsets)
+
+    def bf16_buffer(self) -> torch.Tensor:
+        """The flat bf16 tensor that ``bf16()``'s views look into, for a kernel that writes the
+        cast itself (``fused.rmsprop_step_from_grads``); it then calls ``bf16_written()``."""
+        if self._bf16 is None:
+            self._bf16 = torch.empty(self.data.shape, dtype=torch.bfloat16, device=self.data.device)
+            self._bf16_views = [
+                self._bf16.as_strided(p.size(), p.stride(), offset)
+                for p, offset in zip(self.params, self._offsets, strict=True)
+            ]
+        return self._bf16
+
+    def bf16_written(self) -> None:
+        """Note that ``bf16_buffer()`` now holds the cast of the parameters as they are."""
+        self._bf16_version = self._version()
+
+    def _version(self) -> tuple[int, ...]:
+        return (self.data._version, *(p._version for p in self.params))
+
     def bf16(self) -> list[torch.Tensor]:
         """The parameters cast to bfloat16, in their order, shapes and strides: views of one flat
         bf16 copy, recast only when some parameter was written since the last call.
@@ -63,15 +86,10 @@ class FlatParameters:
         one-pass RMSProp kernel) and each parameter's own (``load_state_dict`` writes through
         the parameters, whose counters are not the flat tensor's).
         """
-        if self._bf16 is None:
-            self._bf16 = torch.empty(self.data.shape, dtype=torch.bfloat16, device=self.data.device)
-            self._bf16_views = [
-                self._bf16.as_strided(p.size(), p.stride(), offset)
-                for p, offset in zip(self.params, self._offsets, strict=True)
-            ]
-        version = (self.data._version, *(p._version for p in self.params))
+        buffer = self.bf16_buffer()
+        version = self._version()
         if self._bf16_version != version:
-            self._bf16.copy_(self.data)
+            buffer.copy_(self.data)
             self._bf16_version = version
         return self._bf16_views
 

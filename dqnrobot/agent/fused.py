@@ -480,15 +480,15 @@ def rmsprop_available() -> bool:
     return _rmsprop_exact
 
 
-def rmsprop_step(optimizer: torch.optim.Optimizer) -> None:
-    """``optimizer.step()`` for a ``torch.optim.RMSprop`` over one flat fp32 CPU tensor, in one
-    pass where the kernel reproduces torch's bits (``rmsprop_available``); otherwise, for any
-    other setting, and for the first step (which creates torch's state), ``optimizer.step()``."""
+def _one_pass_rmsprop(optimizer: torch.optim.Optimizer) -> bool:
+    """True when ``optimizer``'s step can be the one-pass kernel: a ``torch.optim.RMSprop`` with
+    its state made (after the first step) over one flat fp32 contiguous CPU tensor, with the
+    options the kernel has, and the kernel matching torch here."""
     group = optimizer.param_groups[0]
     params = group["params"]
     state = optimizer.state[params[0]] if len(params) == 1 else {}
     param = params[0]
-    if (
+    return (
         isinstance(optimizer, torch.optim.RMSprop)
         and len(optimizer.param_groups) == 1
         and len(params) == 1
@@ -502,7 +502,60 @@ def rmsprop_step(optimizer: torch.optim.Optimizer) -> None:
         and not (group["maximize"] or group.get("foreach") or group.get("differentiable"))
         and not isinstance(group["lr"], torch.Tensor)
         and rmsprop_available()
+    )
+
+
+def rmsprop_step_from_grads(
+    optimizer: torch.optim.Optimizer, flat: Any, grads: list[torch.Tensor]
+) -> None:
+    """Set ``flat``'s gradient to ``grads`` and take ``optimizer.step()``: the update by hand's
+    last step (agent/backprop.py).
+
+    Args:
+        optimizer: the learner's RMSprop over ``flat.data``.
+        flat: the learner's ``FlatParameters``.
+        grads: one bf16 gradient per parameter, in parameter order.
+
+    The gradient becomes 0 + grads, what ``AccumulateGrad`` leaves in a zeroed ``.grad``. Where
+    the one-pass kernel applies (``rmsprop_step``'s conditions, each gradient laid out like its
+    parameter), one C++ pass writes the gradient, takes the step and writes ``flat``'s bf16 copy
+    of the new weights, the bits of ``.to(torch.bfloat16)``; otherwise the same one after the other.
+    """
+    if _one_pass_rmsprop(optimizer) and all(
+        g.dtype == torch.bfloat16 and g.stride() == p.stride()
+        for g, p in zip(grads, flat.params, strict=True)
     ):
+        group = optimizer.param_groups[0]
+        state = optimizer.state[flat.data]
+        with torch.no_grad():
+            _module.rmsprop_step_bf16_grads(
+                flat.data,
+                flat.grad,
+                state["square_avg"],
+                grads,
+                flat.offsets,
+                flat.bf16_buffer(),
+                group["lr"],
+                group["alpha"],
+                group["eps"],
+            )
+            state["step"] += 1
+        flat.bf16_written()
+        return
+    flat.zero_grad()
+    for p, grad in zip(flat.params, grads, strict=True):
+        p.grad.add_(grad)
+    rmsprop_step(optimizer)
+
+
+def rmsprop_step(optimizer: torch.optim.Optimizer) -> None:
+    """``optimizer.step()`` for a ``torch.optim.RMSprop`` over one flat fp32 CPU tensor, in one
+    pass where the kernel reproduces torch's bits (``rmsprop_available``); otherwise, for any
+    other setting, and for the first step (which creates torch's state), ``optimizer.step()``."""
+    if _one_pass_rmsprop(optimizer):
+        group = optimizer.param_groups[0]
+        param = group["params"][0]
+        state = optimizer.state[param]
         with torch.no_grad():
             _module.rmsprop_step(
                 param, param.grad, state["square_avg"], group["lr"], group["alpha"], group["eps"]

@@ -23,7 +23,7 @@ from torch import nn
 
 from dqnrobot.agent import backprop
 from dqnrobot.agent.flat_params import FlatParameters
-from dqnrobot.agent.fused import rmsprop_step
+from dqnrobot.agent.fused import rmsprop_step, rmsprop_step_from_grads
 from dqnrobot.agent.network import PRECISIONS, QNetwork
 from dqnrobot.agent.replay import Batch, ReplayMemory
 from dqnrobot.agent.target_cache import TargetValueCache
@@ -254,23 +254,24 @@ class DQNLearner:
         obs, actions, rewards, next_obs, dones = self._batch_tensors(batch)
         y = self.td_target(rewards, next_obs, dones, batch.transition_ids, memory)
         self.flat.check()  # every .grad still a view of the flat gradient that RMSProp reads
-        self.flat.zero_grad()
         if self.by_hand:
             # The same forward, loss and gradients as autograd's below, written out
-            # (agent/backprop.py); autograd's AccumulateGrad adds them into the zeroed .grad too.
+            # (agent/backprop.py)
             weights = self.flat.bf16()
             q_all, tape = backprop.forward(weights, obs, tape=True)
             loss = self._loss(q_all, actions, y)
             grad_q = backprop.loss_grad(self.loss_name, q_all, actions, y)
             grads = backprop.backward(weights, tape, grad_q)
-            for p, grad in zip(self.flat.params, grads, strict=True):
-                p.grad.add_(grad)
+            # .grad = grads, as AccumulateGrad leaves them in a zeroed .grad, then
+            # optimizer.step(): one pass where a kernel reproduces the bits (agent/fused.py)
+            rmsprop_step_from_grads(self.optimizer, self.flat, grads)
         else:
             q_all = self.online(obs).float()
             loss = self._loss(q_all, actions, y)
+            self.flat.zero_grad()
             loss.backward()  # accumulates in place into the zeroed views
-        # optimizer.step(), in one pass where a kernel reproduces its bits (agent/fused.py)
-        rmsprop_step(self.optimizer)
+            # optimizer.step(), in one pass where a kernel reproduces its bits (agent/fused.py)
+            rmsprop_step(self.optimizer)
         self.updates += 1
         return float(loss.item()), float(q_all.detach().max(dim=1).values.mean().item())
 

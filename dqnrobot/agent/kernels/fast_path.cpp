@@ -194,6 +194,9 @@ torch::Tensor mm_nn(torch::Tensor g, torch::Tensor W);
 bool rmsprop_ready();
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg, double lr, double alpha,
                   double eps);
+void rmsprop_step_bf16_grads(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
+                             std::vector<torch::Tensor> grads, std::vector<int64_t> offsets,
+                             torch::Tensor param_bf16, double lr, double alpha, double eps);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("first_layer_ready", &first_layer_ready, "whether first_layer_fwd can run here (AMX)");
@@ -207,6 +210,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mm_nn", &mm_nn, "g.mm(W) of bf16 (M, N), (N, K), AMX");
   m.def("rmsprop_ready", &rmsprop_ready, "whether rmsprop_step can reproduce torch's sqrt here");
   m.def("rmsprop_step", &rmsprop_step, "torch's RMSprop step in one pass, in place");
+  m.def("rmsprop_step_bf16_grads", &rmsprop_step_bf16_grads,
+        "grad = 0 + bf16 gradients, rmsprop_step, the bf16 copy of the new parameters: one pass");
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
   m.def("unfold_rows", &unfold_rows, "uint8 frames -> bf16 row-unfolded NHWC conv input");
   m.def("pool_relu_fwd", &pool_relu_fwd, "relu(max_pool2d(x, 2)) and argmax bytes, NHWC");

@@ -158,6 +158,90 @@ void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_
   square_avg.unsafeGetTensorImpl()->bump_version();
 }
 
+// The update by hand's last step (agent/fused.py: rmsprop_step_from_grads): for each parameter's
+// bf16 gradient grads[i] (dense, in the memory order of its flat view at offsets[i]; together they
+// cover the flat tensor), grad = 0 + float(g), what AccumulateGrad leaves in a zeroed .grad (-0
+// becomes +0); then rmsprop_step's arithmetic; then the new parameter rounded to bf16 into
+// param_bf16 exactly as torch's fp32 -> bf16 copy_ rounds (RNE on the bits, denormals kept, NaN
+// -> 0xffff). Block by block, so a block stays in L1 between the three: one pass over memory
+// instead of the zero fill, eight adds, the step and the cast.
+static void widen_plus_zero(const uint16_t* src, float* dst, int64_t n) {
+  int64_t j = 0;
+#if defined(__AVX512F__)
+  const __m512 zero = _mm512_setzero_ps();
+  for (; j + 16 <= n; j += 16) {
+    const __m512i w = _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_loadu_si256((const __m256i*)(src + j))), 16);
+    _mm512_storeu_ps(dst + j, _mm512_add_ps(zero, _mm512_castsi512_ps(w)));
+  }
+#endif
+  for (; j < n; ++j) {
+    uint32_t u = (uint32_t)src[j] << 16;
+    float f;
+    std::memcpy(&f, &u, 4);
+    dst[j] = 0.0f + f;  // not an identity for f = -0, so no compiler folds it (no -ffast-math)
+  }
+}
+
+static void round_to_bf16(const float* src, uint16_t* dst, int64_t n) {
+  int64_t j = 0;
+#if defined(__AVX512F__)
+  const __m512i one = _mm512_set1_epi32(1), bias = _mm512_set1_epi32(0x7fff), nan = _mm512_set1_epi32(0xffff);
+  for (; j + 16 <= n; j += 16) {
+    const __m512 x = _mm512_loadu_ps(src + j);
+    const __m512i v = _mm512_castps_si512(x);
+    __m512i t = _mm512_add_epi32(_mm512_add_epi32(_mm512_and_si512(_mm512_srli_epi32(v, 16), one), bias), v);
+    t = _mm512_srli_epi32(t, 16);
+    t = _mm512_mask_blend_epi32(_mm512_cmp_ps_mask(x, x, _CMP_ORD_Q), nan, t);
+    _mm256_storeu_si256((__m256i*)(dst + j), _mm512_cvtepi32_epi16(t));
+  }
+#endif
+  for (; j < n; ++j) {
+    uint32_t u;
+    std::memcpy(&u, src + j, 4);
+    dst[j] = std::isnan(src[j]) ? uint16_t(0xffff) : uint16_t((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
+  }
+}
+
+void rmsprop_step_bf16_grads(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
+                             std::vector<torch::Tensor> grads, std::vector<int64_t> offsets,
+                             torch::Tensor param_bf16, double lr, double alpha, double eps) {
+  check_args(param, grad, square_avg);
+  TORCH_CHECK(vmsSqrt != nullptr, "this torch has no MKL vmsSqrt to reproduce its sqrt");
+  const int64_t n = param.numel();
+  TORCH_CHECK(param_bf16.scalar_type() == torch::kBFloat16 && param_bf16.is_contiguous() &&
+              param_bf16.numel() == n, "param_bf16 must be a contiguous bf16 tensor like param");
+  TORCH_CHECK(grads.size() == offsets.size(), "one offset per gradient");
+  int64_t covered = 0;
+  for (size_t i = 0; i < grads.size(); ++i) {
+    TORCH_CHECK(grads[i].scalar_type() == torch::kBFloat16 && grads[i].device().is_cpu() &&
+                grads[i].is_non_overlapping_and_dense(), "gradients must be dense bf16 CPU tensors");
+    TORCH_CHECK(offsets[i] == covered, "the gradients must cover the flat tensor in order");
+    covered += grads[i].numel();
+  }
+  TORCH_CHECK(covered == n, "the gradients must cover the flat tensor");
+  float* p = param.data_ptr<float>();
+  float* g = grad.data_ptr<float>();
+  float* sa = square_avg.data_ptr<float>();
+  uint16_t* pb = (uint16_t*)param_bf16.data_ptr();
+  const float alpha_f = static_cast<float>(alpha), v_f = static_cast<float>(1.0 - alpha),
+              eps_f = static_cast<float>(eps), s_f = static_cast<float>(-lr);
+  for (size_t i = 0; i < grads.size(); ++i) {
+    const uint16_t* src = (const uint16_t*)grads[i].data_ptr();
+    const int64_t off = offsets[i], m = grads[i].numel();
+    for (int64_t b0 = 0; b0 < m; b0 += kBlock) {
+      const int64_t k = std::min<int64_t>(kBlock, m - b0), at = off + b0;
+      widen_plus_zero(src + b0, g + at, k);
+#if defined(__AVX512F__)
+      if (g_inline_ok) step_inline(p + at, g + at, sa + at, k, alpha_f, v_f, eps_f, s_f);
+      else
+#endif
+        step_mkl_blocks(p + at, g + at, sa + at, k, alpha_f, v_f, eps_f, s_f);
+      round_to_bf16(p + at, pb + at, k);
+    }
+  }
+  for (auto* t : {&param, &grad, &square_avg, &param_bf16}) t->unsafeGetTensorImpl()->bump_version();
+}
+
 // True when this build can run rmsprop_step: torch's MKL sqrt is there to reproduce.
 bool rmsprop_ready() { return vmsSqrt != nullptr; }
 
