@@ -53,11 +53,6 @@ class FlatParameters:
         self._bf16_views: list[torch.Tensor] = []
         self._bf16_version: tuple[int, ...] = ()
 
-    @property
-    def offsets(self) -> list[int]:
-        """Where each parameter's view starts in the flat tensors, in parameter order."""
-        return list(self._offsets)
-
     def bf16_buffer(self) -> torch.Tensor:
         """The flat bf16 tensor that ``bf16()``'s views look into, for a kernel that writes the
         cast itself (``fused.rmsprop_step_from_grads``); it then calls ``bf16_written()``."""

@@ -15,6 +15,7 @@ plain PyTorch operators it replaces, bit for bit (tests/test_fused.py):
                                  one pass too
     rmsprop_step(optimizer)      ``optimizer.step()`` of the learner's RMSprop over its one flat
                                  tensor, in one pass (kernels/rmsprop.cpp)
+    rmsprop_step_from_grads(...) the same from bf16 gradients, also writing the bf16 weight copy
 
 ``kernels()`` hands out the compiled module itself; agent/backprop.py calls its AMX kernels
 directly, among them the fully connected layers' matrix products (kernels/linear_amx.cpp:
@@ -533,7 +534,6 @@ def rmsprop_step_from_grads(
                 flat.grad,
                 state["square_avg"],
                 grads,
-                flat.offsets,
                 flat.bf16_buffer(),
                 group["lr"],
                 group["alpha"],

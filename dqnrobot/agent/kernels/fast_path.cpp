@@ -195,8 +195,8 @@ bool rmsprop_ready();
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg, double lr, double alpha,
                   double eps);
 void rmsprop_step_bf16_grads(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
-                             std::vector<torch::Tensor> grads, std::vector<int64_t> offsets,
-                             torch::Tensor param_bf16, double lr, double alpha, double eps);
+                             std::vector<torch::Tensor> grads, torch::Tensor param_bf16, double lr,
+                             double alpha, double eps);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("first_layer_ready", &first_layer_ready, "whether first_layer_fwd can run here (AMX)");

@@ -127,24 +127,20 @@ static void step_inline(float* __restrict p, const float* __restrict g, float* _
 }
 #endif
 
-static void rmsprop_step_impl(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
-                              double lr, double alpha, double eps, int mode) {
-  check_args(param, grad, square_avg);
-  TORCH_CHECK(vmsSqrt != nullptr, "this torch has no MKL vmsSqrt to reproduce its sqrt");
-  const int64_t n = param.numel();
-  TORCH_CHECK(n < (int64_t(1) << 31), "too large");
-  float* p = param.data_ptr<float>();
-  const float* g = grad.data_ptr<float>();
-  float* sa = square_avg.data_ptr<float>();
-  // Scalars converted exactly as ATen's Scalar::to<float>() does (double -> float).
-  const float alpha_f = static_cast<float>(alpha);
-  const float v_f = static_cast<float>(1.0 - alpha);
-  const float eps_f = static_cast<float>(eps);
-  const float s_f = static_cast<float>(-lr);
+// The step's scalars, converted exactly as ATen's Scalar::to<float>() does (double -> float).
+struct StepScalars {
+  float alpha, v, eps, s;
+  StepScalars(double lr, double alpha_, double eps_)
+      : alpha(static_cast<float>(alpha_)), v(static_cast<float>(1.0 - alpha_)),
+        eps(static_cast<float>(eps_)), s(static_cast<float>(-lr)) {}
+};
+
+// The step over n consecutive values: inline where the replica of MKL's sqrt checked out.
+static void step_range(float* p, const float* g, float* sa, int64_t n, const StepScalars& k) {
 #if defined(__AVX512F__)
-  if (mode != 1 && g_inline_ok) { step_inline(p, g, sa, n, alpha_f, v_f, eps_f, s_f); return; }
+  if (g_inline_ok) { step_inline(p, g, sa, n, k.alpha, k.v, k.eps, k.s); return; }
 #endif
-  step_mkl_blocks(p, g, sa, n, alpha_f, v_f, eps_f, s_f);
+  step_mkl_blocks(p, g, sa, n, k.alpha, k.v, k.eps, k.s);
 }
 
 // param, grad, square_avg: fp32 contiguous CPU, same numel; param and square_avg updated in place.
@@ -153,14 +149,18 @@ static void rmsprop_step_impl(torch::Tensor param, torch::Tensor grad, torch::Te
 // bf16 copy, FlatParameters.bf16) sees the write.
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
                          double lr, double alpha, double eps) {
-  rmsprop_step_impl(param, grad, square_avg, lr, alpha, eps, 0);
+  check_args(param, grad, square_avg);
+  TORCH_CHECK(vmsSqrt != nullptr, "this torch has no MKL vmsSqrt to reproduce its sqrt");
+  TORCH_CHECK(param.numel() < (int64_t(1) << 31), "too large");
+  step_range(param.data_ptr<float>(), grad.data_ptr<float>(), square_avg.data_ptr<float>(), param.numel(),
+             StepScalars(lr, alpha, eps));
   param.unsafeGetTensorImpl()->bump_version();
   square_avg.unsafeGetTensorImpl()->bump_version();
 }
 
 // The update by hand's last step (agent/fused.py: rmsprop_step_from_grads): for each parameter's
-// bf16 gradient grads[i] (dense, in the memory order of its flat view at offsets[i]; together they
-// cover the flat tensor), grad = 0 + float(g), what AccumulateGrad leaves in a zeroed .grad (-0
+// bf16 gradient grads[i] (dense, in the memory order of its flat view; back to back, in parameter
+// order, they cover the flat tensor), grad = 0 + float(g), what AccumulateGrad leaves in a zeroed .grad (-0
 // becomes +0); then rmsprop_step's arithmetic; then the new parameter rounded to bf16 into
 // param_bf16 exactly as torch's fp32 -> bf16 copy_ rounds (RNE on the bits, denormals kept, NaN
 // -> 0xffff). Block by block, so a block stays in L1 between the three: one pass over memory
@@ -203,41 +203,36 @@ static void round_to_bf16(const float* src, uint16_t* dst, int64_t n) {
 }
 
 void rmsprop_step_bf16_grads(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
-                             std::vector<torch::Tensor> grads, std::vector<int64_t> offsets,
-                             torch::Tensor param_bf16, double lr, double alpha, double eps) {
+                             std::vector<torch::Tensor> grads, torch::Tensor param_bf16, double lr,
+                             double alpha, double eps) {
   check_args(param, grad, square_avg);
   TORCH_CHECK(vmsSqrt != nullptr, "this torch has no MKL vmsSqrt to reproduce its sqrt");
   const int64_t n = param.numel();
   TORCH_CHECK(param_bf16.scalar_type() == torch::kBFloat16 && param_bf16.is_contiguous() &&
               param_bf16.numel() == n, "param_bf16 must be a contiguous bf16 tensor like param");
-  TORCH_CHECK(grads.size() == offsets.size(), "one offset per gradient");
   int64_t covered = 0;
-  for (size_t i = 0; i < grads.size(); ++i) {
-    TORCH_CHECK(grads[i].scalar_type() == torch::kBFloat16 && grads[i].device().is_cpu() &&
-                grads[i].is_non_overlapping_and_dense(), "gradients must be dense bf16 CPU tensors");
-    TORCH_CHECK(offsets[i] == covered, "the gradients must cover the flat tensor in order");
-    covered += grads[i].numel();
+  for (const auto& gi : grads) {
+    TORCH_CHECK(gi.scalar_type() == torch::kBFloat16 && gi.device().is_cpu() && gi.is_non_overlapping_and_dense(),
+                "gradients must be dense bf16 CPU tensors");
+    covered += gi.numel();
   }
   TORCH_CHECK(covered == n, "the gradients must cover the flat tensor");
   float* p = param.data_ptr<float>();
   float* g = grad.data_ptr<float>();
   float* sa = square_avg.data_ptr<float>();
   uint16_t* pb = (uint16_t*)param_bf16.data_ptr();
-  const float alpha_f = static_cast<float>(alpha), v_f = static_cast<float>(1.0 - alpha),
-              eps_f = static_cast<float>(eps), s_f = static_cast<float>(-lr);
-  for (size_t i = 0; i < grads.size(); ++i) {
-    const uint16_t* src = (const uint16_t*)grads[i].data_ptr();
-    const int64_t off = offsets[i], m = grads[i].numel();
+  const StepScalars scalars(lr, alpha, eps);
+  int64_t off = 0;  // where this gradient's parameter starts in the flat tensor
+  for (const auto& gi : grads) {
+    const uint16_t* src = (const uint16_t*)gi.data_ptr();
+    const int64_t m = gi.numel();
     for (int64_t b0 = 0; b0 < m; b0 += kBlock) {
       const int64_t k = std::min<int64_t>(kBlock, m - b0), at = off + b0;
       widen_plus_zero(src + b0, g + at, k);
-#if defined(__AVX512F__)
-      if (g_inline_ok) step_inline(p + at, g + at, sa + at, k, alpha_f, v_f, eps_f, s_f);
-      else
-#endif
-        step_mkl_blocks(p + at, g + at, sa + at, k, alpha_f, v_f, eps_f, s_f);
+      step_range(p + at, g + at, sa + at, k, scalars);
       round_to_bf16(p + at, pb + at, k);
     }
+    off += m;
   }
   for (auto* t : {&param, &grad, &square_avg, &param_bf16}) t->unsafeGetTensorImpl()->bump_version();
 }
