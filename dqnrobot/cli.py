@@ -120,11 +120,76 @@ def plot(results: ResultsOpt = Path("results")) -> None:
 
 @app.command()
 @_clean_errors
-def report(results: ResultsOpt = Path("results")) -> None:
-    """Write RESULTS/REPORT.md: each claim of the paper, its statistic and a computed verdict."""
+def report(
+    results: Annotated[
+        Path | None,
+        typer.Option(
+            "--results", help="Results directory (default results/, or the study's folder)."
+        ),
+    ] = None,
+    study: Annotated[
+        str | None,
+        typer.Option(help="A study file or name: write STUDY.md of its cells instead."),
+    ] = None,
+) -> None:
+    """Write RESULTS/REPORT.md: each claim of the paper, its statistic and a computed verdict;
+    with --study, STUDY.md: every claim in every cell of the study."""
+    if study is not None:
+        from dqnrobot.analysis.study_report import write_study_report
+        from dqnrobot.experiment.study import STUDIES_OUT, load_study
+
+        parsed = load_study(study)
+        out = results if results is not None else STUDIES_OUT / parsed.name
+        typer.echo(f"wrote {write_study_report(parsed, out)}")
+        return
     from dqnrobot.analysis.report import write_report
 
-    typer.echo(f"wrote {write_report(results)}")
+    typer.echo(f"wrote {write_report(results if results is not None else Path('results'))}")
+
+
+@app.command("study")
+@_clean_errors
+def study_cmd(
+    file: Annotated[
+        str, typer.Argument(help="A study file, or a name under experiments/studies/.")
+    ],
+    out: Annotated[
+        Path | None, typer.Option(help="Results directory (default results/studies/<name>).")
+    ] = None,
+    jobs: Annotated[
+        int | None, typer.Option(help="Runs at a time (default: as many as fit the cores).")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option(help="Train finished runs afresh (the old ones are moved aside).")
+    ] = False,
+    backend: Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")] = "process",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    cell: Annotated[
+        list[str] | None, typer.Option("--cell", help="Only this cell (repeatable).")
+    ] = None,
+    seed: Annotated[
+        list[int] | None, typer.Option("--seed", help="Only this seed (repeatable).")
+    ] = None,
+    list_cells: Annotated[
+        bool, typer.Option("--list", help="Print the cells and their runs; train nothing.")
+    ] = False,
+) -> None:
+    """Train a study's grid (cells x methods x seeds) in one pool; resumable like `run`."""
+    from dqnrobot.experiment.study import STUDIES_OUT, load_study, run_study
+
+    if jobs is not None and jobs < 1:
+        raise DqnRobotError(f"--jobs must be >= 1, got {jobs}")
+    parsed = load_study(file)
+    if list_cells:
+        n = 0
+        for cell in parsed.cells:
+            typer.echo(f"{cell.name}: {', '.join(cell.methods)} x {len(parsed.seeds)} seeds")
+            n += len(cell.methods) * len(parsed.seeds)
+        typer.echo(f"{len(parsed.cells)} cells, {n} runs, into {out or STUDIES_OUT / parsed.name}")
+        return
+    path = run_study(parsed, out, jobs, force, backend, address, progress, cells=cell, seeds=seed)
+    typer.echo(f"study {parsed.name}: every run finished under {path}")
 
 
 @app.command()

@@ -28,6 +28,19 @@ class Config:
 
     track: str  #: training course name or path to a course file
     camera: str  #: "body" (methods b–d) or "nobody" (method a)
+    center_line: bool  #: paint the white center line on the floor (false: a plain gray road)
+    camera_preset: str  #: "ours" or "webots": sets the camera keys below (see CAMERA_PRESETS)
+    camera_hfov_deg: float  #: horizontal field of view (degrees)
+    camera_horizon_row: float  #: the horizon's image row (0 = top edge; 15 = a level camera)
+    body_camera_height: float  #: "body" mount: lens height above the floor (m)
+    body_camera_forward: float  #: "body" mount: lens ahead of the body's centre (m; < 0 behind)
+    nobody_camera_height: float  #: "nobody" mount: lens height above the floor (m)
+    nobody_camera_forward: float  #: "nobody" mount: lens ahead of the body's centre (m)
+    camera_noise: float  #: SD of Gaussian pixel noise, share of the full range (Webots' noise)
+    actuator_noise: float  #: SD of the random factor on each action's distance and angle
+    far_distance: float  #: +10 when every sensor reads at least this (m)
+    collision_terminal: bool  #: a collision ends the episode for the target (false: bootstrap)
+    restart_heading: str  #: after a collision face "road" (a road direction) or "random"
     train_max_steps: int  #: learning episodes without a collision end here (truncated)
     warmup_steps: int  #: steps that only collect experience (paper: 10,000)
     test_interval: int  #: learning steps between test runs (paper: 5,000)
@@ -41,6 +54,8 @@ class Config:
     learning_rate: float  #: RMSProp learning rate
     rmsprop_alpha: float  #: RMSProp smoothing constant
     rmsprop_eps: float  #: RMSProp epsilon
+    rmsprop_momentum: float  #: RMSProp momentum (torch.optim.RMSprop's; 0 = none)
+    rmsprop_centered: bool  #: centred RMSProp (Graves 2013; torch.optim.RMSprop's centered)
     loss: str  #: "mse" or "huber"
     double_dqn: bool  #: Double DQN targets (beyond the paper)
     best_target_reuse: bool  #: reuse the best target network (§5.1)
@@ -50,6 +65,8 @@ class Config:
     ps_alpha: float  #: damping factor alpha (paper: 0.7)
     ps_reward: float  #: the reward that triggers sharing (paper: the -20 collision penalty)
     ps_until_test: int  #: switch Profit Sharing off after this test; 0 = never (method-f)
+    probe_starts: bool  #: at every test also drive from every test start (probe.csv)
+    reuse_measure: str  #: best-target reuse judges "test" (the paper's one start) or "probe"
     device: str  #: "cpu", "cuda" or "auto"
     precision: str  #: "fp32" or "bf16"
 
@@ -66,10 +83,59 @@ FIELDS: dict[str, type] = {f.name: f.type for f in dataclasses.fields(Config)}
 _TYPES = {"str": str, "int": int, "float": float, "bool": bool}
 _CHOICES = {
     "camera": ("body", "nobody"),
+    "camera_preset": ("ours", "webots"),
+    "restart_heading": ("road", "random"),
+    "reuse_measure": ("test", "probe"),
     "loss": ("mse", "huber"),
     "device": ("cpu", "cuda", "auto"),
     "precision": ("fp32", "bf16"),
 }
+
+
+#: Named camera set-ups: a layer (method, protocol, study level, ``--set``) that sets
+#: ``camera_preset`` gets these keys first, then its own, so one key can still be changed on top.
+#: "ours": today's camera (docs/choices/camera.md): 60° wide, the horizon 3 rows below the top
+#: (a level camera with a lens shift, like a 15.5° tilt), 14 cm up; the two mounts 4 cm apart.
+#: "webots": a Webots ``Camera`` node's defaults (Webots reference manual, Camera: fieldOfView
+#: 0.7854 rad = 45°, no tilt unless the robot's designer adds one, square pixels, noise 0), level,
+#: so the horizon sits on the middle row; mounted the way a small robot's camera is: (b) on a
+#: short post at the back of the top disc, looking over the body (its front rim shows as a strip
+#: at the bottom), (a) at the front rim, where no ray meets the body.
+CAMERA_PRESETS: dict[str, dict[str, float]] = {
+    "ours": {
+        "camera_hfov_deg": 60.0,
+        "camera_horizon_row": 3.0,
+        "body_camera_height": 0.14,
+        "body_camera_forward": 0.04,
+        "nobody_camera_height": 0.14,
+        "nobody_camera_forward": 0.08,
+    },
+    "webots": {
+        "camera_hfov_deg": 45.0,
+        "camera_horizon_row": 15.0,
+        "body_camera_height": 0.145,
+        "body_camera_forward": -0.06,
+        "nobody_camera_height": 0.14,
+        "nobody_camera_forward": 0.08,
+    },
+}
+
+
+def apply_layer(values: dict[str, Any], layer: dict[str, Any], where: str) -> None:
+    """Write one layer's keys into ``values`` (checked and coerced); a ``camera_preset`` in the
+    layer first writes its preset's camera keys, so the layer's own keys win over the preset."""
+    for key in layer:
+        if key not in FIELDS:
+            raise _unknown_key(key, where)
+    if "camera_preset" in layer:
+        preset = layer["camera_preset"]
+        if preset not in CAMERA_PRESETS:
+            raise DqnRobotError(
+                f"camera_preset = {preset!r} in {where}; choose one of {', '.join(CAMERA_PRESETS)}"
+            )
+        values.update(CAMERA_PRESETS[preset])
+    for key, value in layer.items():
+        values[key] = _coerce(key, value, where)
 
 
 def experiments_dir() -> Path:
@@ -200,6 +266,28 @@ def validate(c: Config) -> Config:
         raise bad("ps_alpha", "must be in (0, 1)")
     if c.ps_k < 1:
         raise bad("ps_k", "must be >= 1")
+    if c.rmsprop_momentum < 0 or c.rmsprop_momentum >= 1:
+        raise bad("rmsprop_momentum", "must be in [0, 1)")
+    if not 0.0 < c.camera_hfov_deg < 170.0:
+        raise bad("camera_hfov_deg", "must be in (0, 170) degrees")
+    if not 0.0 <= c.camera_horizon_row < 30.0:
+        raise bad("camera_horizon_row", "must be in [0, 30) (rows from the image's top edge)")
+    for mount in ("body", "nobody"):
+        key = f"{mount}_camera_height"
+        if not 0.0 < getattr(c, key) < 0.15:
+            # the renderer draws no wall tops: a lens above the 15 cm walls would see past them
+            raise bad(key, "must be in (0, 0.15) m: above the floor, below the walls' top")
+        key = f"{mount}_camera_forward"
+        if abs(getattr(c, key)) > 0.08:
+            raise bad(key, "must be within the body's radius, [-0.08, 0.08] m")
+    if not 0.0 <= c.camera_noise <= 1.0:
+        raise bad("camera_noise", "must be in [0, 1] (a share of the full pixel range)")
+    if not 0.0 <= c.actuator_noise <= 0.5:
+        raise bad("actuator_noise", "must be in [0, 0.5]")
+    if not 0.01 <= c.far_distance <= 0.70:
+        raise bad("far_distance", "must be within the sensors' range, [0.01, 0.70] m")
+    if c.reuse_measure == "probe" and not c.probe_starts:
+        raise bad("reuse_measure", "'probe' needs probe_starts = true")
     if c.ps_until_test < 0:
         raise bad("ps_until_test", "must be >= 0 (0 = never switch off)")
     if c.batch_size > c.warmup_steps:
@@ -214,8 +302,16 @@ def validate(c: Config) -> Config:
     return c
 
 
+def paper_defaults() -> dict[str, Any]:
+    """The keys and values of ``experiments/paper.toml`` (every default)."""
+    return _read_toml(experiments_dir() / "paper.toml")
+
+
 def load_config(
-    method: str, protocol: str | None = None, overrides: list[str] | tuple[str, ...] = ()
+    method: str,
+    protocol: str | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    layers: list[tuple[str, dict[str, Any]]] | tuple[()] = (),
 ) -> Config:
     """Resolve a method (name under ``experiments/`` or a path) into a validated Config.
 
@@ -223,6 +319,8 @@ def load_config(
         method: a method name such as ``"method-d"`` or a path to a TOML file with ``extends``.
         protocol: an overlay without ``extends`` (``"quick"`` or a path), applied after the method.
         overrides: ``KEY=VALUE`` strings, applied last.
+        layers: ``(where, {key: value})`` pairs applied after the protocol, before the
+            overrides (a study's keys and its cell's levels); ``where`` names them in errors.
     """
     defaults_path = experiments_dir() / "paper.toml"
     values = _read_toml(defaults_path)
@@ -233,21 +331,18 @@ def load_config(
     if missing:
         raise DqnRobotError(f"{defaults_path} lacks keys: {', '.join(sorted(missing))}")
 
-    layers = _method_layers(_resolve_file(method, "method"))
+    method_layers = _method_layers(_resolve_file(method, "method"))
     if protocol is not None:
         ppath = _resolve_file(protocol, "protocol")
         pdata = _read_toml(ppath)
         if "extends" in pdata:
             raise DqnRobotError(f"{ppath} is a method (it has 'extends'), not a protocol overlay")
-        layers.append((ppath, pdata))
-    for path, data in layers:
-        for key, value in data.items():
-            if key not in FIELDS:
-                raise _unknown_key(key, str(path))
-            values[key] = _coerce(key, value, str(path))
+        method_layers.append((ppath, pdata))
+    for path, data in [*method_layers, *layers]:
+        apply_layer(values, data, str(path))
     for item in overrides:
         key, value = parse_set(item)
-        values[key] = value
+        apply_layer(values, {key: value}, "--set")
     values = {k: _coerce(k, v, "config") for k, v in values.items()}
     return validate(Config(**values))
 

@@ -31,10 +31,10 @@ from gymnasium.wrappers import (
 )
 
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, Camera
+from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, Camera, MountGeometry
 from dqnrobot.world.physics import BACKWARD, Physics, RobotSpec, wrap_angle
 from dqnrobot.world.sensors import read_sensors
-from dqnrobot.world.track import Track, load_track
+from dqnrobot.world.track import FLOOR_GRAY, Track, load_track
 
 Pose = tuple[float, float, float]
 
@@ -55,6 +55,9 @@ RECOVER_MIN_GAIN = 0.001
 #: Top-down render size (pixels) of the longer arena side.
 RENDER_SIZE = 400
 
+#: After a collision the robot faces one of the two road directions ("road") or any ("random").
+RESTART_HEADINGS = ("road", "random")
+
 _START_KINDS = ("train", "test", "recover")
 _OPTION_KEYS = ("start", "index", "pose")
 #: The trail and robot colours of the top-down picture (RGB).
@@ -71,6 +74,16 @@ class RobotEnv(gym.Env):
         camera: the camera mount, ``"body"`` (sees its own body) or ``"nobody"``.
         max_episode_steps: ``truncated`` becomes True at this many steps (None: never).
         render_mode: None or ``"rgb_array"`` (a top-down picture of course, robot and trail).
+        camera_geometry: the camera's geometry when not the mount's default
+            (``dqnrobot.world.camera.mount_geometry(mount, hfov_deg=..., ...)``).
+        far_distance: +10 when every sensor reads at least this (m).
+        restart_heading: after a collision, face one of the two road directions (``"road"``)
+            or a uniformly random heading (``"random"``, the paper's words read literally).
+        center_line: paint the white center line (False: the road is plain gray).
+        camera_noise: SD of Gaussian noise added to every RGB channel of every pixel, as a
+            share of the full range (Webots' ``Camera.noise``); 0 = none.
+        actuator_noise: SD of the random factors ``1 + N(0, SD)`` by which each action's
+            travel and heading change are scaled (independently); 0 = exact actions.
 
     Raises:
         DqnRobotError: an unknown course, camera mount or render mode, or a bad step cap.
@@ -84,7 +97,21 @@ class RobotEnv(gym.Env):
         camera: str = "body",
         max_episode_steps: int | None = 1000,
         render_mode: str | None = None,
+        *,
+        camera_geometry: MountGeometry | None = None,
+        far_distance: float = FAR_DISTANCE,
+        restart_heading: str = "road",
+        center_line: bool = True,
+        camera_noise: float = 0.0,
+        actuator_noise: float = 0.0,
     ) -> None:
+        if restart_heading not in RESTART_HEADINGS:
+            raise DqnRobotError(
+                f"restart_heading must be one of {', '.join(RESTART_HEADINGS)}, "
+                f"got {restart_heading!r}"
+            )
+        if not (camera_noise >= 0 and actuator_noise >= 0 and far_distance > 0):
+            raise DqnRobotError("camera_noise and actuator_noise must be >= 0, far_distance > 0")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise DqnRobotError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if max_episode_steps is not None and (
@@ -95,13 +122,22 @@ class RobotEnv(gym.Env):
             raise DqnRobotError(f"max_episode_steps must be an int >= 1, got {max_episode_steps!r}")
         self.track = track if isinstance(track, Track) else load_track(track)
         self.mount = camera
+        floor = self.track.floor
+        if not center_line:
+            floor = np.empty_like(floor)
+            floor[...] = np.array(FLOOR_GRAY, dtype=np.uint8)
         self.camera = Camera(
             camera,
             self.track.walls,
-            self.track.floor,
+            floor,
             self.track.floor_resolution,
             self.track.wall_height,
+            geometry=camera_geometry,
         )
+        self.far_distance = float(far_distance)
+        self.restart_heading = restart_heading
+        self.camera_noise = float(camera_noise)
+        self.actuator_noise = float(actuator_noise)
         self.render_mode = render_mode
         self.max_episode_steps = max_episode_steps
         self.spec_robot = RobotSpec()
@@ -142,8 +178,7 @@ class RobotEnv(gym.Env):
         self.steps = 0
         x, y, h = self.physics.pose
         self.trail = [(x, y)]
-        obs = self.camera.render(x, y, h)
-        return obs, self._info(x, y, h, False)
+        return self._observe(x, y, h), self._info(x, y, h, False)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Drive one action.
@@ -158,7 +193,11 @@ class RobotEnv(gym.Env):
         a = int(action)
         if not 0 <= a <= 3:
             raise DqnRobotError(f"action must be 0..3, got {action!r}")
-        collided = self.physics.step(a)
+        if self.actuator_noise > 0:
+            f_distance, f_angle = 1.0 + self.actuator_noise * self.np_random.standard_normal(2)
+            collided = self.physics.step(a, float(f_distance), float(f_angle))
+        else:
+            collided = self.physics.step(a)
         self.steps += 1
         x, y, h = self.physics.pose
         self.trail.append((x, y))
@@ -172,7 +211,7 @@ class RobotEnv(gym.Env):
         else:
             reward = 0.0
         truncated = self.max_episode_steps is not None and self.steps >= self.max_episode_steps
-        return self.camera.render(x, y, h), reward, collided, truncated, info
+        return self._observe(x, y, h), reward, collided, truncated, info
 
     def render(self) -> np.ndarray | None:
         """The top-down picture (RGB uint8, y up) with ``render_mode="rgb_array"``, else None."""
@@ -186,13 +225,20 @@ class RobotEnv(gym.Env):
 
     # --- helpers ---------------------------------------------------------------------------
 
+    def _observe(self, x: float, y: float, h: float) -> np.ndarray:
+        frame = self.camera.render(x, y, h)
+        if self.camera_noise > 0:
+            noise = self.np_random.normal(0.0, 255.0 * self.camera_noise, frame.shape)
+            frame = np.clip(np.rint(frame + noise), 0, 255).astype(np.uint8)
+        return frame
+
     def _info(self, x: float, y: float, h: float, collided: bool) -> dict[str, Any]:
         sensors = read_sensors(self.physics.space, x, y, h, self.spec_robot.radius)
         return {
             "pose": (x, y, h),
             "sensors": tuple(sensors.tolist()),
             "collided": collided,
-            "far": bool(sensors.min() >= FAR_DISTANCE),
+            "far": bool(sensors.min() >= self.far_distance),
             "offset": self.track.offset(x, y),
         }
 
@@ -260,6 +306,9 @@ class RobotEnv(gym.Env):
         px, py, tangent, dist = track.nearest(x, y)
         if dist >= RECOVER_TOLERANCE:
             x, y = px, py  # stuck (e.g. scraping along a wall): place it on the line
+        if self.restart_heading == "random":
+            # The paper's "restarted in a randomly selected direction", read literally.
+            return x, y, wrap_angle(float(self.np_random.uniform(-math.pi, math.pi)))
         # One of the two road directions, not a random absolute one: inside a loop most
         # absolute directions face a wall a few centimetres away.
         flip = int(self.np_random.integers(2))
@@ -392,6 +441,7 @@ def make_env(
     camera: str = "body",
     max_steps: int = 1000,
     render_mode: str | None = None,
+    **world: Any,
 ) -> gym.Env:
     """The paper's env: RobotEnv + TimeLimit + GrayscaleObservation + FrameStackObservation(2).
 
@@ -400,12 +450,16 @@ def make_env(
         camera: the camera mount, ``"body"`` or ``"nobody"``.
         max_steps: the step cap (``truncated`` at this many steps).
         render_mode: None or ``"rgb_array"``.
+        world: RobotEnv's keyword-only settings (camera geometry, far distance, restart
+            heading, center line, noise); a run's come from ``experiment.envs.world_options``.
 
     Returns:
         an env whose observation is (2, 30, 50) uint8: ``obs[-1]`` the newest frame, ``obs[0]``
         the previous one (at reset both are the first frame).
     """
-    env: gym.Env = RobotEnv(track, camera, max_episode_steps=max_steps, render_mode=render_mode)
+    env: gym.Env = RobotEnv(
+        track, camera, max_episode_steps=max_steps, render_mode=render_mode, **world
+    )
     env = TimeLimit(env, max_steps)
     return _paper_wrappers(env)
 

@@ -51,7 +51,8 @@ class DQNLearner:
 
     Args:
         config: the run's settings; this class reads ``gamma``, ``learning_rate``,
-            ``rmsprop_alpha``, ``rmsprop_eps``, ``loss``, ``double_dqn``, ``device`` and
+            ``rmsprop_alpha``, ``rmsprop_eps``, ``rmsprop_momentum``, ``rmsprop_centered``,
+            ``loss``, ``double_dqn``, ``device`` and
             ``precision``.
         seed: seeds the initial weights (through a forked torch RNG, so the caller's global torch
             RNG is left untouched); the same seed gives the same initial networks.
@@ -114,6 +115,8 @@ class DQNLearner:
             lr=config.learning_rate,
             alpha=config.rmsprop_alpha,
             eps=config.rmsprop_eps,
+            momentum=config.rmsprop_momentum,
+            centered=config.rmsprop_centered,
         )
         self.updates = 0
         self.by_hand = backprop.available(self.online)

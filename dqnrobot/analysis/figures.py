@@ -37,9 +37,11 @@ from dqnrobot.analysis.results import (  # noqa: E402
     Run,
     load_eval_trajectories,
     load_evals,
+    load_probe,
     load_trajectories,
     method_label,
     methods_of,
+    probe_scores,
     require_runs,
     track_stem,
 )
@@ -224,10 +226,13 @@ def reward_matrix(evals: pd.DataFrame, method: str) -> tuple[np.ndarray, np.ndar
 
 
 def plot_rewards(results: Path, runs: list[Run]) -> list[Path]:
-    """Fig. 8: accumulated test reward per test run: seeds thin, mean bold, 95 % bootstrap band."""
+    """Fig. 8: accumulated test reward per test run: seeds thin, mean bold, 95 % bootstrap band
+    (the paper's one test run per test); dashed, where the runs have a probe.csv, the probe's
+    mean over the starts that need no reversing, with its band."""
     evals = load_evals(runs)
     if evals.empty:
         raise _Skip("needs runs with evals.csv (train with `dqnrobot run <method>`)")
+    scores = probe_scores(load_probe(runs))
     methods = [m for m in methods_of(runs) if (evals["method"] == m).any()]
     n = len(methods)
     ncols = min(n, 4) if n != 5 else 3
@@ -247,6 +252,12 @@ def plot_rewards(results: Path, runs: list[Run]) -> list[Path]:
         ax.fill_between(x, lo, hi, color=color, alpha=0.25, lw=0, label="95 % bootstrap CI")
         ax.plot(x, mean, "-", color=color, lw=2.0, label=f"mean of {len(seeds)} seeds")
         ax.plot([], [], "-", color=color, lw=0.7, alpha=0.5, label="single seeds")
+        if (scores["method"] == method).any():
+            px, pvalues, _ = reward_matrix(scores, method)
+            pmean, plo, phi = stats.pointwise_mean_ci(pvalues)
+            ax.fill_between(px, plo, phi, color="0.3", alpha=0.15, lw=0)
+            ax.plot(px, pmean, "--", color="0.15", lw=1.6, label="probe: mean over starts")
+            overlay.plot(px, pmean, "--", color=color, lw=1.4)
         ax.set_title(method_label(method), fontsize=10)
         ax.set_xlabel("test run")
         ax.set_ylabel("accumulated reward")
@@ -256,7 +267,10 @@ def plot_rewards(results: Path, runs: list[Run]) -> list[Path]:
         overlay.plot(
             x, mean, "-", color=color, lw=2.0, label=f"{method_label(method)} ({len(seeds)} seeds)"
         )
-    overlay.set_title("all methods: mean over seeds with 95 % bootstrap CI", fontsize=10)
+    title = "all methods: mean over seeds with 95 % bootstrap CI"
+    if not scores.empty:
+        title += " (dashed: the probe)"
+    overlay.set_title(title, fontsize=10)
     overlay.set_xlabel("test run")
     overlay.set_ylabel("accumulated reward")
     overlay.grid(alpha=0.3)
@@ -536,11 +550,12 @@ def _situation_rows(results: Path, runs: list[Run]) -> tuple[pd.DataFrame, dict[
 
 
 def _camera_image(run: Run | None, track: Any, x: float, y: float, heading: float) -> np.ndarray:
-    from dqnrobot.world.camera import Camera
+    from dqnrobot.experiment.envs import make_run_env
 
-    mount = run.config.get("camera", "body") if run is not None else "body"
-    cam = Camera(mount, track.walls, track.floor, track.floor_resolution, track.wall_height)
-    return cam.render(x, y, heading)
+    # The run's own camera (mount, geometry, center line), noise-free.
+    cfg = {k: v for k, v in (run.config if run is not None else {}).items() if k != "camera_noise"}
+    env = make_run_env(cfg, 1, track=track)
+    return env.unwrapped.camera.render(x, y, heading)
 
 
 def plot_q_values(results: Path, runs: list[Run]) -> list[Path]:

@@ -25,10 +25,13 @@ from dqnrobot.analysis.results import (
     load_eval,
     load_eval_trajectories,
     load_evals,
+    load_probe,
     load_trajectories,
     method_label,
     methods_of,
+    probe_scores,
     require_runs,
+    reversal_starts,
 )
 from dqnrobot.env import REWARD_FAR
 
@@ -68,12 +71,29 @@ class Claim:
     verdict: str = stats.INCONCLUSIVE
     rule: str = ""
     details: list[str] = field(default_factory=list)
+    #: Which episodes the statistic is computed from (MEASURES' keys).
+    measure: str = "one start"
+
+
+#: The measures a claim can rest on, as the summary table names them, and what they are.
+MEASURES = {
+    "probe": "the probe: greedy runs of each test's target network from every test start that "
+    "can be survived without reversing (probe.csv), averaged per test",
+    "one start": "the paper's measure: one greedy test run per test from a random start "
+    "(evals.csv)",
+    "final net": "greedy runs of the final target network from every test start that can be "
+    "survived without reversing (`dqnrobot evaluate --track figure8`)",
+    "course": "greedy runs of the final network from every start of the course",
+    "steps": "the states visited by the trained network (test runs and evaluations)",
+}
 
 
 def _fmt(v: float, digits: int = 1) -> str:
     if v is None or not np.isfinite(v):
         return "n/a"
-    return f"{v:,.{digits}f}"
+    text = f"{v:,.{digits}f}"
+    # -0.0 rounds to "-0": a sign that says nothing
+    return text[1:] if text.startswith("-") and float(text[1:].replace(",", "")) == 0 else text
 
 
 def _ci(ci: tuple[float, float], digits: int = 1) -> str:
@@ -231,9 +251,12 @@ def _c5_source(
     """
     evs = {m: load_eval(results, m, TRAINING_COURSE) for m in (A, B, C, D)}
     if all(ev is not None and not ev.empty for ev in evs.values()):
+        # The starts that only reversing survives are the same wall for every method: apart.
+        rev = reversal_starts(TRAINING_COURSE)
 
         def from_eval(method: str, column: str) -> np.ndarray:
             ev = evs[method]
+            ev = ev[~ev["start_index"].isin(rev)]
             return ev.groupby("seed")[column].mean().to_numpy(dtype=float)
 
         steps = [
@@ -243,15 +266,45 @@ def _c5_source(
         ]
         rows = pd.concat(steps) if steps else pd.DataFrame()
         what = (
-            "greedy episodes of the final network from every test start "
-            f"of the {TRAINING_COURSE} course"
+            "greedy episodes of the final network from the test starts "
+            f"of the {TRAINING_COURSE} course that need no reversing"
         )
         return what, from_eval, rows
 
     def from_tests(method: str, column: str) -> np.ndarray:
         return per_seed(evals, method, column, window=window)
 
+    if "reversal_reward" in evals.columns:
+        return (
+            f"the probe's episodes of the final tests ({window[0]}–{window[1]}), starts that "
+            "need no reversing",
+            from_tests,
+            pd.DataFrame(),
+        )
     return f"the final tests ({window[0]}–{window[1]})", from_tests, pd.DataFrame()
+
+
+def _reversal_detail(
+    claim: Claim, results: Path, scores: pd.DataFrame, window: tuple[int, int]
+) -> None:
+    """Add how the methods fare from the starts that only reversing survives (reported apart)."""
+    rev = reversal_starts(TRAINING_COURSE)
+    parts = []
+    for m in (A, B, C, D):
+        ev = load_eval(results, m, TRAINING_COURSE)
+        if ev is not None and not ev.empty:
+            e = ev[ev["start_index"].isin(rev)]
+            if len(e):
+                parts.append(f"{m} {e['collided'].mean():.2f}")
+        elif "reversal_collided" in scores.columns:
+            d = scores[(scores["method"] == m) & (scores["test_number"] >= window[0])]
+            if len(d):
+                parts.append(f"{m} {d['reversal_collided'].mean():.2f}")
+    if parts:
+        claim.details.append(
+            f"collision share from the starts only reversing survives (indices "
+            f"{', '.join(map(str, rev))}), reported apart: {', '.join(parts)}"
+        )
 
 
 def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame, results: Path) -> Claim:
@@ -264,6 +317,13 @@ def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame, results: 
         "C5",
         "after learning (a)/(b) hit the wall soon; (c)/(d) keep away from the walls",
         f"share of {what} ending in a collision, (a)+(b) − (c)+(d)",
+        measure=(
+            "final net"
+            if what.startswith("greedy")
+            else "probe"
+            if "reversal_reward" in evals.columns
+            else "one start"
+        ),
     )
 
     def pooled(methods: tuple[str, ...], column: str) -> np.ndarray:
@@ -292,6 +352,7 @@ def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame, results: 
                 f"mean minimum sensor reading, {' + '.join(group)}: "
                 f"{_fmt(g['min_sensor'].mean() if len(g) else np.nan, 3)} m"
             )
+    _reversal_detail(share, results, evals, w)
     share.verdict = stats.combine([share.verdict, steps_v])
     share.rule += (
         "; and the same rule for steps survived ((c)+(d) − (a)+(b)); both must hold; "
@@ -312,6 +373,7 @@ def claim_c6(results: Path, runs: list[Run]) -> Claim:
         f"the (d) net avoids walls and turns left and right on the unseen {TEST_COURSE} course",
         f"share of episodes on {TEST_COURSE} without a collision (one per start pose), "
         "mean over seeds",
+        measure="course",
     )
     ev = load_eval(results, ANALYSED_METHOD, TEST_COURSE)
     claim.rule = (
@@ -374,6 +436,7 @@ def claim_c7(results: Path, runs: list[Run], evals: pd.DataFrame) -> Claim:
         "C7",
         "Q(s, a) is low near a wall and high far from it; the action into the wall is very low",
         "Spearman correlation of V(s) = max_a Q(s, a) with the minimum sensor reading, per seed",
+        measure="steps",
     )
     claim.rule = (
         "supported if the 95 % CI of the mean per-seed correlation lies above 0 and that of "
@@ -423,18 +486,48 @@ def claim_c7(results: Path, runs: list[Run], evals: pd.DataFrame) -> Claim:
     return claim
 
 
+def test_scores(runs: list[Run], evals: pd.DataFrame) -> tuple[pd.DataFrame, str]:
+    """(per-test scores, measure): the probe's where every run of (a)–(d) has one (low noise),
+    else the paper's one test run per test."""
+    paper_runs = [r for r in runs if r.method in (A, B, C, D)]
+    if paper_runs and all(r.file("probe.csv").is_file() for r in paper_runs):
+        return probe_scores(load_probe(paper_runs)), "probe"
+    return evals, "one start"
+
+
 def evaluate_claims(results: Path) -> list[Claim]:
-    """Every claim of SPEC §3 tested on the runs under ``results``."""
+    """Every claim of SPEC §3 tested on the runs under ``results``.
+
+    C1–C5 rest on the probe where every run has one, and C1–C4 then also report the paper's own
+    one-start measure beside it; C6 and C7 have their own episodes (``MEASURES``).
+    """
     results = Path(results)
     runs = require_runs(results)
     evals = load_evals(runs)
     traj = load_trajectories(runs)
+    scores, measure = test_scores(runs, evals)
+
+    def on_tests(make: Callable[[pd.DataFrame, list[Run]], Claim]) -> Callable[[], Claim]:
+        def claim() -> Claim:
+            c = make(scores, runs)
+            c.measure = measure
+            if measure != "one start":
+                paper = make(evals, runs)
+                c.details.append(
+                    f"the paper's measure (one test run per test from a random start): "
+                    f"{_fmt(paper.estimate)} (95 % CI {_ci(paper.ci)}, P = "
+                    f"{_fmt(paper.p_improvement, 2)}) -> {paper.verdict}"
+                )
+            return c
+
+        return claim
+
     makers: list[Callable[[], Claim]] = [
-        lambda: claim_c1(evals, runs),
-        lambda: claim_c2(evals, runs),
-        lambda: claim_c3(evals, runs),
-        lambda: claim_c4(evals, runs),
-        lambda: claim_c5(evals, runs, traj, results),
+        on_tests(claim_c1),
+        on_tests(claim_c2),
+        on_tests(claim_c3),
+        on_tests(claim_c4),
+        lambda: claim_c5(scores, runs, traj, results),
         lambda: claim_c6(results, runs),
         lambda: claim_c7(results, runs, evals),
     ]
@@ -515,19 +608,22 @@ def _protocol_section(runs: list[Run], evals: pd.DataFrame) -> list[str]:
         "From the last `wall_time` of each run's evals.csv (seconds since the run started, "
         "resumes included).",
         "",
-        "| method | runs | mean per run | shortest | longest | all runs |",
-        "|---|---|---|---|---|---|",
+        "| method | runs | mean per run | shortest | longest | all runs | of which the probe |",
+        "|---|---|---|---|---|---|---|",
     ]
     total_all = 0.0
+    probe = load_probe(runs)
     for m in methods_of(runs):
         wt = evals[evals["method"] == m].groupby("seed")["wall_time"].max().astype(float)
         if wt.empty:
-            lines.append(f"| {method_label(m)} | 0 | n/a | n/a | n/a | n/a |")
+            lines.append(f"| {method_label(m)} | 0 | n/a | n/a | n/a | n/a | n/a |")
             continue
         total_all += float(wt.sum())
+        spent = probe.loc[probe["method"] == m, "seconds"].astype(float).sum()
+        share = f"{spent / wt.sum():.1%}" if spent > 0 and wt.sum() > 0 else "n/a"
         lines.append(
             f"| {method_label(m)} | {len(wt)} | {_hms(wt.mean())} | {_hms(wt.min())} | "
-            f"{_hms(wt.max())} | {_hms(wt.sum())} |"
+            f"{_hms(wt.max())} | {_hms(wt.sum())} | {share} |"
         )
     lines += ["", f"All runs together: {_hms(total_all)} (h:mm:ss).", ""]
     return lines
@@ -595,14 +691,14 @@ def render_report(results: Path) -> str:
         "",
         "## Summary",
         "",
-        "| claim | statistic | estimate | 95 % CI | P(X > Y)* | seeds | verdict |",
-        "|---|---|---|---|---|---|---|",
+        "| claim | statistic | measure | estimate | 95 % CI | P(X > Y)* | seeds | verdict |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in claims:
         digits = 2 if c.key in ("C5", "C6", "C7") else 1
         lines.append(
-            f"| {c.key} | {c.statistic} | {_fmt(c.estimate, digits)} | {_ci(c.ci, digits)} | "
-            f"{_fmt(c.p_improvement, 2)} | {c.seeds} | **{c.verdict}** |"
+            f"| {c.key} | {c.statistic} | {c.measure} | {_fmt(c.estimate, digits)} | "
+            f"{_ci(c.ci, digits)} | {_fmt(c.p_improvement, 2)} | {c.seeds} | **{c.verdict}** |"
         )
     lines += [
         "",
@@ -614,6 +710,12 @@ def render_report(results: Path) -> str:
         "share of seeds beyond the threshold instead. For C5 the seeds are runs of two methods "
         "pooled.",
         "",
+        "Measures: "
+        + "; ".join(
+            f"**{k}**: {v}" for k, v in MEASURES.items() if k in {c.measure for c in claims}
+        )
+        + ".",
+        "",
         "## Claims in detail",
         "",
     ]
@@ -622,6 +724,7 @@ def render_report(results: Path) -> str:
             f"### {c.key}: {c.text}",
             "",
             f"- statistic: {c.statistic}",
+            f"- measure: {MEASURES[c.measure]}",
             f"- estimate {_fmt(c.estimate, 3)}, 95 % CI {_ci(c.ci, 3)}, "
             f"P = {_fmt(c.p_improvement, 2)}, seeds {c.seeds}",
             f"- rule: {c.rule}",

@@ -3,7 +3,8 @@
 Everything the figures and the report show is read through this module, so a malformed or
 missing file fails here with one clear :class:`DqnRobotError` line instead of a pandas traceback.
 
-    results/<method>/seed-<k>/{config.json, evals.csv, train.csv, trajectories.csv, model.pt, DONE}
+    results/<method>/seed-<k>/{config.json, evals.csv, train.csv, trajectories.csv, probe.csv,
+                              model.pt, DONE}
     results/<method>/eval-<track>.csv  (+ eval-<track>-trajectories.csv, written by evaluate.py)
 """
 
@@ -22,6 +23,7 @@ from dqnrobot.errors import DqnRobotError
 # The layout's column names have one owner, the store that writes them.
 from dqnrobot.experiment.store import (
     EVALS_COLUMNS,
+    PROBE_COLUMNS,
     TRAIN_COLUMNS,
     TRAJECTORY_COLUMNS,
 )
@@ -228,6 +230,70 @@ def load_trajectories(runs: list[Run]) -> pd.DataFrame:
     df = _load_per_run(runs, "trajectories.csv", TRAJECTORY_COLUMNS)
     df["v"] = df[list(Q_COLUMNS)].max(axis=1) if len(df) else pd.Series(dtype=float)
     return df
+
+
+def reversal_starts(track: str) -> tuple[int, ...]:
+    """Test starts of a course that only reversing survives (``world/reversal.py``).
+
+    Args:
+        track: a course name or file.
+    """
+    from dqnrobot.world.reversal import starts_needing_reversal
+    from dqnrobot.world.track import load_track
+
+    return starts_needing_reversal(load_track(track))
+
+
+def has_probe(runs: list[Run]) -> bool:
+    """True when every run in ``runs`` (at least one) wrote a probe.csv."""
+    return bool(runs) and all(r.file("probe.csv").is_file() for r in runs)
+
+
+def load_probe(runs: list[Run]) -> pd.DataFrame:
+    """All probe.csv rows with ``method``, ``seed``, ``test_number`` (as in :func:`load_evals`)
+    and ``needs_reversal`` (the start is one that only reversing survives on the run's course)."""
+    frames = []
+    for run in runs:
+        path = run.file("probe.csv")
+        if not path.is_file():
+            continue
+        df = read_csv(path, PROBE_COLUMNS)
+        df.insert(0, "seed", run.seed)
+        df.insert(0, "method", run.method)
+        rev = reversal_starts(str(run.config.get("track", "figure8")))
+        df["needs_reversal"] = df["start_index"].isin(rev)
+        frames.append(df)
+    cols = ["method", "seed", *PROBE_COLUMNS, "needs_reversal", "test_number"]
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    df = pd.concat(frames, ignore_index=True)
+    df["test_number"] = df.groupby(["method", "seed"])["test"].rank(method="dense").astype(int)
+    return df
+
+
+def probe_scores(probe: pd.DataFrame) -> pd.DataFrame:
+    """One row per (method, seed, test): the probe's low-noise summary of that test's network.
+
+    Columns: ``method, seed, test, test_number, step``; ``reward``, ``steps`` and ``collided``
+    (mean reward, mean steps and collision share over the starts that can be survived without
+    reversing, the columns :func:`load_evals` has, so the same statistics apply);
+    ``reversal_reward`` and ``reversal_collided`` (the same over the starts that need reversing).
+    """
+    cols = ["method", "seed", "test", "test_number", "step"]
+    if probe.empty:
+        return pd.DataFrame(
+            columns=[*cols, "reward", "steps", "collided", "reversal_reward", "reversal_collided"]
+        )
+    keys = ["method", "seed", "test"]
+    fwd = probe[~probe["needs_reversal"]].groupby(keys)
+    out = probe.groupby(keys)[["test_number", "step"]].first()
+    out["reward"] = fwd["reward"].mean()
+    out["steps"] = fwd["steps"].mean()
+    out["collided"] = fwd["collided"].mean()
+    rev = probe[probe["needs_reversal"]].groupby(keys)
+    out["reversal_reward"] = rev["reward"].mean()
+    out["reversal_collided"] = rev["collided"].mean()
+    return out.reset_index()
 
 
 def eval_paths(results: Path, method: str, track: str) -> tuple[Path, Path]:

@@ -265,3 +265,32 @@ def combine(verdicts: list[str]) -> str:
     if all(v == SUPPORTED for v in verdicts):
         return SUPPORTED
     return INCONCLUSIVE
+
+
+def iqm(x: np.ndarray | list[float]) -> float:
+    """Interquartile mean (the mean of the middle 50 %; rliable's ``aggregate_iqm`` is this
+    scipy call), NaNs dropped."""
+    a = _clean(x)
+    return float(stats.trim_mean(a, 0.25)) if len(a) else float("nan")
+
+
+def iqm_ci(matrix: np.ndarray, level: float = LEVEL) -> tuple[float, float]:
+    """Percentile-bootstrap CI of the IQM of a runs x tests score matrix, resampling runs (seeds)
+    with replacement, as rliable's stratified bootstrap does for one task.
+
+    Args:
+        matrix: one row per seed, one column per test (NaN where a run has not got there).
+        level: confidence level.
+    """
+    m = np.asarray(matrix, dtype=float)
+    if m.ndim != 2:
+        return (float("nan"), float("nan"))
+    m = m[:, np.all(np.isfinite(m), axis=0)]  # the tests every run has reached
+    if m.shape[0] < 2 or m.shape[1] == 0:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    picks = rng.integers(m.shape[0], size=(N_RESAMPLES, m.shape[0]))
+    values = stats.trim_mean(m[picks].reshape(N_RESAMPLES, -1), 0.25, axis=1)
+    tail = (1 - level) / 2 * 100
+    lo, hi = np.percentile(values, [tail, 100 - tail])
+    return (float(lo), float(hi))

@@ -136,7 +136,7 @@ def write_video(
         DqnRobotError: when the run has no model.pt or the video cannot be written.
     """
     from dqnrobot.analysis.results import track_stem
-    from dqnrobot.env import make_env
+    from dqnrobot.experiment.envs import make_run_env
     from dqnrobot.experiment.evaluate import load_target_network, run_episode, single_thread
 
     results = Path(results)
@@ -148,7 +148,7 @@ def write_video(
         )
     net = load_target_network(run.file("model.pt"))
     cap = int(run.config.get("test_max_steps", 300))
-    env = make_env(track, run.config.get("camera", "body"), max_steps=cap, render_mode="rgb_array")
+    env = make_run_env(run.config, cap, track=track, render_mode="rgb_array")
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]] = []
 
     def keep(obs: np.ndarray, q: np.ndarray, info: dict[str, Any], env: Any) -> None:

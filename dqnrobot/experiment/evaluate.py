@@ -149,11 +149,12 @@ def _evaluate_run(
     run: Run, track: str, n_starts: int
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(summary rows, per-step rows) of one seed from every one of ``n_starts`` test starts."""
-    from dqnrobot.env import make_env
+    from dqnrobot.experiment.envs import make_run_env
 
     net = load_target_network(run.file("model.pt"))
     cap = int(run.config.get("test_max_steps", 300))
-    env = make_env(track, run.config.get("camera", "body"), max_steps=cap)
+    # The run's own camera and world keys, on the evaluation's course.
+    env = make_run_env(run.config, cap, track=track)
     summary, steps = [], []
     try:
         for i in range(n_starts):

@@ -23,6 +23,8 @@ import torch
 
 from dqnrobot.config import Config
 from dqnrobot.experiment import store
+from dqnrobot.experiment.envs import make_run_env
+from dqnrobot.experiment.probe import probe_score, run_probe
 from dqnrobot.experiment.rollout import greedy_episode
 
 #: Progress callback: receives a dict with ``seed, step, total_steps, test, num_tests,
@@ -91,9 +93,10 @@ def train_seed(
     from dqnrobot.agent.learner import DQNLearner
     from dqnrobot.agent.replay import ReplayMemory
     from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
-    from dqnrobot.env import make_env, restore, snapshot
+    from dqnrobot.env import restore, snapshot
     from dqnrobot.errors import DqnRobotError
     from dqnrobot.experiment.allocator import keep_freed_memory
+    from dqnrobot.world.reversal import starts_needing_reversal
     from dqnrobot.world.track import load_track
 
     keep_freed_memory()  # ~20 % of an update was page faults (experiment/allocator.py)
@@ -121,8 +124,14 @@ def train_seed(
             else None
         )
         reuse = BestTargetReuse(config.reuse_threshold) if config.best_target_reuse else None
-        env = make_env(config.track, config.camera, max_steps=config.train_max_steps)
-        n_test_starts = len(load_track(config.track).test_starts)  # 3 positions x 8 directions
+        env = make_run_env(config, config.train_max_steps)
+        track = load_track(config.track)
+        n_test_starts = len(track.test_starts)  # 3 positions x 8 directions
+        # method-g judges reuse on the probe's mean over the starts that can be survived forward
+        needing_reversal = starts_needing_reversal(track) if config.reuse_measure == "probe" else ()
+        logs = [store.EVALS_CSV, store.TRAIN_CSV, store.TRAJECTORIES_CSV]
+        if config.probe_starts:
+            logs.append(store.PROBE_CSV)
 
         # --- the run folder: fresh, or cut back to the last checkpoint ---------------------------
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -130,7 +139,7 @@ def train_seed(
         ckpt = store.load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
         if ckpt is None:
             # No checkpoint: whatever rows a killed first attempt left are thrown away.
-            for name in (store.EVALS_CSV, store.TRAIN_CSV, store.TRAJECTORIES_CSV):
+            for name in logs:
                 (run_dir / name).unlink(missing_ok=True)
             store.atomic_write_json(
                 run_dir / store.CONFIG_JSON,
@@ -144,6 +153,11 @@ def train_seed(
         evals = store.CsvLog(run_dir / store.EVALS_CSV, store.EVALS_COLUMNS)
         train_log = store.CsvLog(run_dir / store.TRAIN_CSV, store.TRAIN_COLUMNS)
         traj_log = store.CsvLog(run_dir / store.TRAJECTORIES_CSV, store.TRAJECTORY_COLUMNS)
+        probe_log = (
+            store.CsvLog(run_dir / store.PROBE_CSV, store.PROBE_COLUMNS)
+            if config.probe_starts
+            else None
+        )
 
         total_steps = config.total_steps
         step, test, episode, elapsed_before, last_reward = 0, 0, 0, 0.0, None
@@ -200,7 +214,16 @@ def train_seed(
             ep_return += float(reward)
             ep_steps += 1
 
-            transition = (obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
+            stored_next, stored_terminal = next_obs, bool(terminated)
+            if terminated and not config.collision_terminal:
+                # The episode goes on through the recovery (§6.1.1): the target bootstraps from
+                # the state the robot restarts in, as §3's loss, with no terminal case, reads.
+                # The state slides on as in any step: its newest frame is the first one after
+                # the recovery, the one before it the last frame before the collision.
+                restarted, _ = env.reset(options={"start": "recover"})
+                next_obs = np.concatenate([obs[1:], restarted[-1:]])
+                stored_next, stored_terminal = next_obs, False
+            transition = (obs, action, float(reward), stored_next, stored_terminal, bool(truncated))
             # Profit Sharing holds the last K transitions back and rewrites their rewards when the
             # collision penalty arrives (§5.2); an episode's end releases all it holds, so nothing
             # is shared across a reset. Without it each transition goes straight in.
@@ -238,7 +261,10 @@ def train_seed(
                 ep_return, ep_steps, ep_loss, ep_maxq, ep_updates = 0.0, 0, 0.0, 0.0, 0
                 # After a collision the robot backs up to the center line and faces a random way
                 # (§6.1.1); an episode cut at the step cap restarts at the training start.
-                obs, _ = env.reset(options={"start": "recover" if terminated else "train"})
+                if not terminated:
+                    obs, _ = env.reset(options={"start": "train"})
+                elif config.collision_terminal:
+                    obs, _ = env.reset(options={"start": "recover"})
 
             learning_steps = step - config.warmup_steps
             if learning_steps > 0 and learning_steps % config.test_interval == 0:
@@ -246,12 +272,22 @@ def train_seed(
                 start_index = int(test_rng.integers(n_test_starts))
                 # A fresh test env each time (a few ms): a test then depends on nothing but
                 # (seed, test number, target network), in a resumed run as in an uninterrupted one.
-                test_env = make_env(config.track, config.camera, max_steps=config.test_max_steps)
+                test_env = make_run_env(config, config.test_max_steps)
                 reward_sum, t_steps, collided, rows = run_test(
                     test_env, learner, start_index, _test_reset_seed(seed, test)
                 )
                 test_env.close()
-                fired = bool(reuse.observe(reward_sum, learner.target)) if reuse else False
+                probe = []
+                if probe_log is not None:
+                    # Beyond the paper: the same target network from every test start.
+                    probe = run_probe(config, learner, seed, test, n_test_starts)
+                    probe_log.append([{"test": test, "step": step, **r} for r in probe])
+                judged = (
+                    probe_score(probe, needing_reversal)
+                    if config.reuse_measure == "probe"
+                    else reward_sum
+                )
+                fired = bool(reuse.observe(judged, learner.target)) if reuse else False
                 last_reward = reward_sum
                 traj_log.append([{"test": test, "start_index": start_index, **r} for r in rows])
                 evals.append(
@@ -303,6 +339,7 @@ def train_seed(
                             store.EVALS_CSV: evals.size(),
                             store.TRAIN_CSV: train_log.size(),
                             store.TRAJECTORIES_CSV: traj_log.size(),
+                            **({store.PROBE_CSV: probe_log.size()} if probe_log else {}),
                         },
                     },
                 )
@@ -310,8 +347,9 @@ def train_seed(
             elif step % PROGRESS_EVERY == 0:
                 report("step")
 
-        for log in (evals, train_log, traj_log):
-            log.close()
+        for log in (evals, train_log, traj_log, probe_log):
+            if log is not None:
+                log.close()
         env.close()
         best = reuse.best_state if reuse is not None else None
         store.atomic_torch_save(

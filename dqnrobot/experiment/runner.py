@@ -32,11 +32,31 @@ class _Job:
     seed: int
     run_dir: Path
     config: Config
+    cell: str = ""  #: the study cell the run belongs to ("" outside a study)
 
     @property
     def key(self) -> str:
-        """How messages and reports name the run: ``method-d seed 3``."""
-        return f"{self.method} seed {self.seed}"
+        """How messages and reports name the run: ``method-d seed 3`` (``<cell>/method-d seed 3``
+        in a study)."""
+        name = f"{self.cell}/{self.method}" if self.cell else self.method
+        return f"{name} seed {self.seed}"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One method's runs in one results directory.
+
+    Attributes:
+        config: the method's resolved config.
+        name: its results-folder name (``method-d``).
+        out: the results directory its folder goes under.
+        cell: the study cell it belongs to, for messages ("" outside a study).
+    """
+
+    config: Config
+    name: str
+    out: Path
+    cell: str = ""
 
 
 def _say(line: str) -> None:
@@ -156,15 +176,15 @@ class _Bars:
             self.progress.stop()
 
 
-def _prepare(
-    config: Config, name: str, seeds: Sequence[int], out: Path, force: bool
-) -> tuple[list[_Job], list[Path]]:
+def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[_Job], list[Path]]:
     """Decide per seed: skip (finished), move aside (--force), resume or start. Changes nothing:
     returns (the jobs to run, the folders to move aside first), so that every method and seed is
     checked before the results directory is touched."""
     jobs, aside = [], []
+    config, name = plan.config, plan.name
+    label = f"{plan.cell}/{name}" if plan.cell else name
     for seed in seeds:
-        rdir = store.run_dir(out, name, seed)
+        rdir = store.run_dir(plan.out, name, seed)
         store.check_unlocked(rdir)
         if rdir.exists() and force:
             aside.append(rdir)
@@ -176,11 +196,11 @@ def _prepare(
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
             if store.is_done(rdir):
                 _say(
-                    f"{name} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
+                    f"{label} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
                     f"--force trains it afresh"
                 )
                 continue
-        jobs.append(_Job(name, seed, rdir, config))
+        jobs.append(_Job(name, seed, rdir, config, plan.cell))
     return jobs, aside
 
 
@@ -217,7 +237,6 @@ def run_methods(
         DqnRobotError: bad input (before anything is written), or at the end when any run failed
             (each failure is reported with its method and seed as it happens; the others go on).
     """
-    from dqnrobot.world.track import load_track
 
     methods = list(dict.fromkeys(methods))
     if not methods:
@@ -226,10 +245,32 @@ def run_methods(
     if len(set(names)) < len(names):
         raise DqnRobotError(f"two methods would share a results folder: {', '.join(methods)}")
     configs = [load_config(m, protocol, list(overrides)) for m in methods]
-    for config in configs:
+    plans = [Plan(c, n, Path(out)) for c, n in zip(configs, names, strict=True)]
+    return run_plans(plans, seeds, jobs, protocol, force, backend, address, progress)
+
+
+def run_plans(
+    plans: Sequence[Plan],
+    seeds: Sequence[int],
+    jobs: int | None = None,
+    protocol: str | None = None,
+    force: bool = False,
+    backend: str = "process",
+    address: str | None = None,
+    progress: bool = True,
+) -> list[Path]:
+    """Train every plan for each seed, all runs in one pool (``run_methods``' engine; a study's
+    cells come through here too). Arguments as in :func:`run_methods`.
+
+    Raises:
+        DqnRobotError: bad input (before anything is written), or at the end when any run failed.
+    """
+    from dqnrobot.world.track import load_track
+
+    for plan in plans:
         # A course file that does not close or whose starts are off the road fails here, before
         # any folder is made, not later inside a worker.
-        load_track(config.track)
+        load_track(plan.config.track)
     if backend not in ("process", "ray"):
         raise DqnRobotError(f"backend must be 'process' or 'ray', got {backend!r}")
     if address is not None and backend != "ray":
@@ -247,8 +288,8 @@ def run_methods(
     if jobs is not None and jobs < 1:
         raise DqnRobotError(f"jobs must be >= 1, got {jobs}")
     todo, aside = [], []
-    for config, name in zip(configs, names, strict=True):
-        more, more_aside = _prepare(config, name, seeds, Path(out), force)
+    for plan in plans:
+        more, more_aside = _prepare(plan, seeds, force)
         todo += more
         aside += more_aside
     for rdir in aside:
@@ -340,7 +381,7 @@ def _run_processes(
                 p = ctx.Process(
                     target=_worker,
                     args=(job, protocol, threads, q, os.getpid()),
-                    name=f"dqnrobot-{job.method}-seed-{job.seed}",
+                    name=f"dqnrobot-{job.key.replace('/', '-').replace(' ', '-')}",
                 )
                 p.start()
                 running[job.key] = p
@@ -398,6 +439,7 @@ _SYNC_ORDER = (
     store.EVALS_CSV,
     store.TRAIN_CSV,
     store.TRAJECTORIES_CSV,
+    store.PROBE_CSV,
     store.CHECKPOINT_PT,
 )
 #: ... and at the end; DONE last of all.

@@ -7,9 +7,10 @@ logs are append-only; each append is flushed and fsynced, and a checkpoint recor
 lengths so that a resume can cut off the rows written after it (they are regenerated identically).
 
 Layout (docs/ARCHITECTURE.md): ``<out>/<method>/seed-<k>/`` with config.json, evals.csv,
-train.csv, trajectories.csv, model.pt, checkpoint.pt and DONE. The lock of a run folder lives
-beside it, ``<out>/<method>/.seed-<k>.lock``, so that ``--force`` can move the folder aside while
-holding it; it exists only while a process trains the run (or after one was killed).
+train.csv, trajectories.csv, probe.csv, model.pt, checkpoint.pt and DONE. The lock of a run
+folder lives beside it, ``<out>/<method>/.seed-<k>.lock``, so that ``--force`` can move the
+folder aside while holding it; it exists only while a process trains the run (or after one
+was killed).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ CONFIG_JSON = "config.json"
 EVALS_CSV = "evals.csv"
 TRAIN_CSV = "train.csv"
 TRAJECTORIES_CSV = "trajectories.csv"
+PROBE_CSV = "probe.csv"
 MODEL_PT = "model.pt"
 CHECKPOINT_PT = "checkpoint.pt"
 DONE = "DONE"
@@ -47,6 +49,17 @@ EVALS_COLUMNS = (
     "reuse_fired",
     "start_index",
     "wall_time",
+)
+#: One row per test start per test (the probe, experiment/probe.py).
+PROBE_COLUMNS = (
+    "test",
+    "step",
+    "start_index",
+    "reward",
+    "steps",
+    "collided",
+    "far_share",
+    "seconds",
 )
 TRAIN_COLUMNS = (
     "episode",
@@ -412,6 +425,13 @@ def read_config_record(rdir: Path) -> dict[str, Any] | None:
         raise DqnRobotError(f"{path} is not valid JSON ({e}); move the run folder away") from None
 
 
+def paper_defaults() -> dict[str, Any]:
+    """Every key's default (``experiments/paper.toml``)."""
+    from dqnrobot.config import paper_defaults as defaults
+
+    return defaults()
+
+
 def config_mismatch(rdir: Path, config: dict[str, Any], seed: int) -> str | None:
     """Why the run in ``rdir`` does not belong to ``config``, or None when it does.
 
@@ -421,7 +441,13 @@ def config_mismatch(rdir: Path, config: dict[str, Any], seed: int) -> str | None
     record = read_config_record(rdir)
     if record is None:
         return None
-    old = record.get("config", {})
+    old = dict(record.get("config", {}))
+    # A key added after the run was made did not exist then: every key is added with the
+    # behaviour before it as its default, so the run matches a config that keeps that default.
+    defaults = paper_defaults()
+    for k in set(config) - set(old):
+        if k in defaults:
+            old[k] = defaults[k]
     diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
     if record.get("seed") != seed:
         diff.insert(0, "seed")

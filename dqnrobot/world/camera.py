@@ -25,6 +25,7 @@ Image column 0 is the left of the view, row 0 the top.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -147,21 +148,24 @@ _GEOMETRY: dict[str, MountGeometry] = {
 }
 
 
-def mount_geometry(mount: str) -> MountGeometry:
-    """The camera geometry of a mount.
+def mount_geometry(mount: str, **changes: float) -> MountGeometry:
+    """The camera geometry of a mount, with any of its fields changed.
 
     Args:
         mount: "body" or "nobody".
+        changes: ``height``, ``forward``, ``hfov_deg`` or ``horizon_row`` to use instead of the
+            mount's default (the config's camera keys, ``experiments/paper.toml``).
 
     Raises:
         DqnRobotError: for any other name (the message names the allowed values).
     """
     try:
-        return _GEOMETRY[mount]
+        geometry = _GEOMETRY[mount]
     except (KeyError, TypeError):
         raise DqnRobotError(
             f"unknown camera mount {mount!r}: choose one of {', '.join(MOUNTS)}"
         ) from None
+    return dataclasses.replace(geometry, **{k: float(v) for k, v in changes.items()})
 
 
 def gray_level(rgb: tuple[int, int, int]) -> int:
@@ -182,6 +186,7 @@ class Camera:
         floor_resolution: metres per floor pixel (``res``).
         wall_height: wall height (m); the paper's walls are 15 cm. Must exceed the camera's
             height (0.14 m).
+        geometry: the mount's geometry when not its default (``mount_geometry(mount, ...)``).
 
     Attributes:
         mount: the mount's name.
@@ -203,8 +208,13 @@ class Camera:
         floor: np.ndarray,
         floor_resolution: float,
         wall_height: float = 0.15,
+        geometry: MountGeometry | None = None,
     ) -> None:
-        self.geometry = mount_geometry(mount)
+        self.geometry = mount_geometry(mount) if geometry is None else geometry
+        if self.geometry.mount != mount:
+            raise DqnRobotError(
+                f"camera geometry of mount {self.geometry.mount!r} given for {mount!r}"
+            )
         self.mount = mount
         walls = np.asarray(walls, dtype=np.float64)
         if walls.ndim != 2 or walls.shape[1] != 4:
@@ -252,7 +262,7 @@ class Camera:
         # Field-of-view cull: a wedge a degree wider than the outermost column ray, its apex
         # ``forward`` (+1 cm) behind the body's centre so it also holds the rays' back parts.
         self._cull_half = math.atan(IMAGE_WIDTH / 2 / f) + math.radians(1.0)
-        self._cull_back = 2 * g.forward + 0.01
+        self._cull_back = 2 * max(g.forward, 0.0) + 0.01
 
         # Sub-pixels of the supersampled image: tangent of the angle below the horizon per
         # sub-row, to the right of the axis per sub-column.

@@ -167,13 +167,17 @@ class Physics:
         n = arbiter.normal  # from the robot (the handler's shape a) towards the wall
         self._normals.append((n.x, n.y))
 
-    def step(self, action: int) -> bool:
+    def step(self, action: int, distance_factor: float = 1.0, angle_factor: float = 1.0) -> bool:
         """Drive one action; return True when the robot touched a wall during it.
 
         Args:
             action: 0 forward, 1 turn right, 2 turn left, 3 backward.
+            distance_factor: scales the action's travel (actuator noise; 1 = exact).
+            angle_factor: scales the action's heading change (actuator noise; 1 = exact).
         """
         v, w = self._speeds[action]
+        if distance_factor != 1.0 or angle_factor != 1.0:
+            v, w = v * distance_factor, w * angle_factor
         body, step, dt = self.body, self.space.step, self._dt
         self._touching = False
         for _ in range(self.spec.substeps):

@@ -1,0 +1,247 @@
+"""STUDY.md: every claim of SPEC §3 in every cell of a study, and two figures.
+
+Each cell is an ordinary results directory, so its claims are those of ``dqnrobot report``
+(:func:`dqnrobot.analysis.report.evaluate_claims`, the same statistics, measures and verdict
+rules); a claim whose methods a cell did not train is marked as not tested there. Beside the
+verdicts, each method's interquartile mean (IQM, rliable's aggregate) of its per-test score with a
+95 % bootstrap CI over seeds. Figures (``<out>/figures/``): ``study_claims`` (claims x cells,
+coloured by verdict) and ``study_rewards`` (Fig. 8's curves, cells x methods).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.patches  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from dqnrobot.analysis import stats  # noqa: E402
+from dqnrobot.analysis.figures import reward_matrix  # noqa: E402
+from dqnrobot.analysis.report import (  # noqa: E402
+    Claim,
+    _ci,
+    _fmt,
+    _needs,
+    evaluate_claims,
+    test_scores,
+)
+from dqnrobot.analysis.results import (  # noqa: E402
+    atomic_write_text,
+    find_runs,
+    load_evals,
+    method_label,
+    methods_of,
+)
+from dqnrobot.errors import DqnRobotError  # noqa: E402
+from dqnrobot.experiment.study import Cell, Study  # noqa: E402
+
+NOT_TESTED = "not tested"
+_VERDICT_COLOURS = {
+    stats.SUPPORTED: "#4caf50",
+    stats.NOT_SUPPORTED: "#e57373",
+    stats.INCONCLUSIVE: "#bdbdbd",
+    NOT_TESTED: "#ffffff",
+}
+CLAIM_KEYS = ("C1", "C2", "C3", "C4", "C5", "C6", "C7")
+
+
+def _cell_claims(study_out: Path, cell: Cell) -> dict[str, Claim | None]:
+    """Each claim in one cell, or None where the cell lacks a method the claim compares."""
+    cell_dir = study_out / cell.name
+    runs = find_runs(cell_dir) if cell_dir.is_dir() else []
+    if not runs:
+        return dict.fromkeys(CLAIM_KEYS)
+    present = {r.method for r in runs}
+    claims = {c.key: c for c in evaluate_claims(cell_dir)}
+    return {k: claims[k] if set(_needs(k)) <= present else None for k in CLAIM_KEYS}
+
+
+def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, str]]:
+    """{method: (seeds x tests score matrix, measure)} of one cell."""
+    cell_dir = study_out / cell.name
+    runs = find_runs(cell_dir) if cell_dir.is_dir() else []
+    if not runs:
+        return {}
+    scores, measure = test_scores(runs, load_evals(runs))
+    out = {}
+    for m in methods_of(runs):
+        if (scores["method"] == m).any():
+            out[m] = (reward_matrix(scores, m)[1], measure)
+    return out
+
+
+def render_study(study: Study, study_out: Path) -> str:
+    """The markdown of STUDY.md (see :func:`write_study_report`)."""
+    all_claims = {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
+    factors = list(study.factors)
+    lines = [
+        f"# Study `{study.name}`",
+        "",
+        f"Written by `dqnrobot report --study {study.path.name}` from `{study_out}`. "
+        "Every number is computed from the results files of the cells.",
+        "",
+    ]
+    if study.description:
+        lines += [study.description.strip(), ""]
+    lines += [
+        f"Protocol: {study.protocol or 'paper'}; keys of every cell: "
+        + (", ".join(f"`{k} = {v!r}`" for k, v in study.base.items()) or "none")
+        + f"; seeds {study.seeds[0]}–{study.seeds[-1]}.",
+        "",
+        "## Cells",
+        "",
+        "| cell | " + " | ".join(factors) + " | methods | runs finished |",
+        "|---|" + "---|" * len(factors) + "---|---|",
+    ]
+    for cell in study.cells:
+        runs = find_runs(study_out / cell.name) if (study_out / cell.name).is_dir() else []
+        lines.append(
+            f"| `{cell.name}` | "
+            + " | ".join(cell.levels[f] for f in factors)
+            + f" | {', '.join(cell.methods)} | {sum(r.done for r in runs)}/"
+            f"{len(cell.methods) * len(study.seeds)} |"
+        )
+    lines += ["", "Levels:", ""]
+    for f, levels in study.factors.items():
+        for lv, keys in levels.items():
+            shown = ", ".join(f"`{k} = {v!r}`" for k, v in keys.items()) or "the defaults"
+            lines.append(f"- {f} = {lv}: {shown}")
+    lines += [
+        "",
+        "## Claims x cells",
+        "",
+        "Each entry: verdict, estimate [95 % CI], seeds, by the rules of `dqnrobot report` "
+        "(REPORT.md of each cell prints them); the measure is the probe's where the runs have one.",
+        "",
+        "| claim | " + " | ".join(f"`{c.name}`" for c in study.cells) + " |",
+        "|---|" + "---|" * len(study.cells),
+    ]
+    for key in CLAIM_KEYS:
+        row = []
+        for cell in study.cells:
+            c = all_claims[cell.name][key]
+            if c is None:
+                row.append("—")
+                continue
+            digits = 2 if key in ("C5", "C6", "C7") else 0
+            row.append(
+                f"**{c.verdict}** {_fmt(c.estimate, digits)} {_ci(c.ci, digits)} ({c.seeds})"
+            )
+        lines.append(f"| {key} | " + " | ".join(row) + " |")
+    lines += [
+        "",
+        "—: the cell did not train every method the claim compares.",
+        "",
+        "## Scores per cell and method",
+        "",
+        "IQM (interquartile mean over seeds x tests) of each test's score, with a 95 % "
+        "bootstrap CI resampling seeds, and the plain mean.",
+        "",
+        "| cell | method | measure | seeds | IQM [95 % CI] | mean |",
+        "|---|---|---|---|---|---|",
+    ]
+    for cell in study.cells:
+        for m, (matrix, measure) in _score_tables(study_out, cell).items():
+            lines.append(
+                f"| `{cell.name}` | {m} | {measure} | {matrix.shape[0]} | "
+                f"{_fmt(stats.iqm(matrix))} {_ci(stats.iqm_ci(matrix))} | "
+                f"{_fmt(float(np.nanmean(matrix)) if matrix.size else float('nan'))} |"
+            )
+    lines += [
+        "",
+        "## Figures",
+        "",
+        "![claims x cells](figures/study_claims.png)",
+        "",
+        "![Fig. 8 per cell](figures/study_rewards.png)",
+        "",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def plot_study(study: Study, study_out: Path) -> list[Path]:
+    """Draw ``study_claims`` and ``study_rewards`` (PNG) into ``<study_out>/figures/``."""
+    out_dir = study_out / "figures"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    all_claims = {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
+    cells = study.cells
+    fig = Figure(figsize=(1.6 + 1.5 * len(cells), 0.6 + 0.45 * len(CLAIM_KEYS)), layout="tight")
+    ax = fig.add_subplot()
+    for j, cell in enumerate(cells):
+        for i, key in enumerate(CLAIM_KEYS):
+            c = all_claims[cell.name][key]
+            verdict = NOT_TESTED if c is None else c.verdict
+            ax.add_patch(
+                matplotlib.patches.Rectangle(
+                    (j, i), 1, 1, color=_VERDICT_COLOURS[verdict], ec="white"
+                )
+            )
+            text = "—" if c is None else _fmt(c.estimate, 2 if key in ("C5", "C6", "C7") else 0)
+            ax.text(j + 0.5, i + 0.5, text, ha="center", va="center", fontsize=7)
+    ax.set_xlim(0, len(cells))
+    ax.set_ylim(len(CLAIM_KEYS), 0)
+    ax.set_xticks(np.arange(len(cells)) + 0.5, [c.name.replace("_", "\n") for c in cells])
+    ax.set_yticks(np.arange(len(CLAIM_KEYS)) + 0.5, CLAIM_KEYS)
+    ax.tick_params(axis="x", labelsize=6)
+    handles = [matplotlib.patches.Patch(color=v, label=k) for k, v in _VERDICT_COLOURS.items()]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title(f"study {study.name}: verdict per claim and cell (estimate inside)", fontsize=9)
+    paths = [out_dir / "study_claims.png"]
+    fig.savefig(paths[0], dpi=130)
+
+    methods = study.methods
+    fig = Figure(figsize=(3.0 * len(methods), 2.2 * len(cells)), layout="constrained")
+    axes = fig.subplots(len(cells), len(methods), squeeze=False, sharex=True, sharey=True)
+    for i, cell in enumerate(cells):
+        cell_dir = study_out / cell.name
+        runs = find_runs(cell_dir) if cell_dir.is_dir() else []
+        evals = load_evals(runs)
+        scores, measure = test_scores(runs, evals) if runs else (evals, "")
+        for j, m in enumerate(methods):
+            ax = axes[i][j]
+            if (evals["method"] == m).any():
+                x, values, _ = reward_matrix(evals, m)
+                ax.plot(x, np.nanmean(values, axis=0), "-", color="#1f77b4", lw=1.2)
+            if measure == "probe" and (scores["method"] == m).any():
+                x, values, _ = reward_matrix(scores, m)
+                mean, lo, hi = stats.pointwise_mean_ci(values)
+                ax.fill_between(x, lo, hi, color="0.3", alpha=0.2, lw=0)
+                ax.plot(x, mean, "--", color="0.1", lw=1.2)
+            if i == 0:
+                ax.set_title(method_label(m), fontsize=8)
+            if j == 0:
+                ax.set_ylabel(cell.name.replace("_", "\n"), fontsize=6)
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize=6)
+    fig.suptitle(
+        "mean test reward per test: solid the paper's one start, dashed the probe (95 % CI)",
+        fontsize=9,
+    )
+    paths.append(out_dir / "study_rewards.png")
+    fig.savefig(paths[1], dpi=110)
+    return paths
+
+
+def write_study_report(study: Study, study_out: Path) -> Path:
+    """Write ``<study_out>/STUDY.md`` and its figures.
+
+    Args:
+        study: the parsed study file.
+        study_out: the study's results directory.
+
+    Raises:
+        DqnRobotError: when no cell has a run yet.
+    """
+    study_out = Path(study_out)
+    if not any(find_runs(study_out / c.name) for c in study.cells if (study_out / c.name).is_dir()):
+        raise DqnRobotError(
+            f"no runs of study {study.name} under {study_out}; train first with "
+            f"`dqnrobot study {study.path}`"
+        )
+    plot_study(study, study_out)
+    return atomic_write_text(render_study(study, study_out), study_out / "STUDY.md")
