@@ -21,6 +21,16 @@ bench_app = typer.Typer(help="Benchmarks that print numbers.", no_args_is_help=T
 app.add_typer(bench_app, name="bench")
 
 ResultsOpt = Annotated[Path, typer.Option("--results", help="Results directory.")]
+# The options `run` and `study` share (both go through the runner's one pool).
+JobsOpt = Annotated[
+    int | None, typer.Option(help="Runs at a time (default: as many as fit the cores).")
+]
+ForceOpt = Annotated[
+    bool, typer.Option(help="Train finished runs afresh (the old ones are moved aside).")
+]
+BackendOpt = Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")]
+AddressOpt = Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")]
+ProgressOpt = Annotated[bool, typer.Option(help="Show progress bars.")]
 
 
 def _clean_errors(fn):
@@ -51,9 +61,7 @@ def run(
     seed: Annotated[
         list[int] | None, typer.Option("--seed", help="Train only these seeds (repeatable).")
     ] = None,
-    jobs: Annotated[
-        int | None, typer.Option(help="Runs at a time (default: as many as fit the cores).")
-    ] = None,
+    jobs: JobsOpt = None,
     out: Annotated[Path, typer.Option(help="Results directory.")] = Path("results"),
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="Override a config key: KEY=VALUE.")
@@ -61,12 +69,10 @@ def run(
     protocol: Annotated[
         str | None, typer.Option(help="Protocol overlay, e.g. 'quick' (experiments/quick.toml).")
     ] = None,
-    force: Annotated[
-        bool, typer.Option(help="Train finished runs afresh (the old ones are moved aside).")
-    ] = False,
-    backend: Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")] = "process",
-    address: Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    force: ForceOpt = False,
+    backend: BackendOpt = "process",
+    address: AddressOpt = None,
+    progress: ProgressOpt = True,
 ) -> None:
     """Train methods for several seeds; finished runs are skipped, unfinished ones resume."""
     from dqnrobot.experiment.runner import run_methods
@@ -156,15 +162,11 @@ def study_cmd(
     out: Annotated[
         Path | None, typer.Option(help="Results directory (default results/studies/<name>).")
     ] = None,
-    jobs: Annotated[
-        int | None, typer.Option(help="Runs at a time (default: as many as fit the cores).")
-    ] = None,
-    force: Annotated[
-        bool, typer.Option(help="Train finished runs afresh (the old ones are moved aside).")
-    ] = False,
-    backend: Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")] = "process",
-    address: Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    jobs: JobsOpt = None,
+    force: ForceOpt = False,
+    backend: BackendOpt = "process",
+    address: AddressOpt = None,
+    progress: ProgressOpt = True,
     cell: Annotated[
         list[str] | None, typer.Option("--cell", help="Only this cell (repeatable).")
     ] = None,

@@ -228,7 +228,8 @@ class RobotEnv(gym.Env):
     def _observe(self, x: float, y: float, h: float) -> np.ndarray:
         frame = self.camera.render(x, y, h)
         if self.camera_noise > 0:
-            noise = self.np_random.normal(0.0, 255.0 * self.camera_noise, frame.shape)
+            # Webots: SD = noise x the channel range, 256 for a colour camera
+            noise = self.np_random.normal(0.0, 256.0 * self.camera_noise, frame.shape)
             frame = np.clip(np.rint(frame + noise), 0, 255).astype(np.uint8)
         return frame
 

@@ -512,6 +512,12 @@ def evaluate_claims(results: Path) -> list[Claim]:
             c = make(scores, runs)
             c.measure = measure
             if measure != "one start":
+                rev = scores.groupby("method")["reversal_reward"].mean()
+                if rev.notna().any():
+                    c.details.append(
+                        "mean reward from the starts only reversing survives, reported apart: "
+                        + ", ".join(f"{m} {_fmt(v)}" for m, v in rev.items() if np.isfinite(v))
+                    )
                 paper = make(evals, runs)
                 c.details.append(
                     f"the paper's measure (one test run per test from a random start): "
