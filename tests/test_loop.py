@@ -24,6 +24,7 @@ TINY = [
     "target_update_interval=50",
     "replay_capacity=2000",
     "test_max_steps=50",
+    "probe_starts=false",  # the probe has tests of its own (test_probe.py); here it only costs
     "batch_size=8",
     "train_max_steps=100",
 ]

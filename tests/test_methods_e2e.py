@@ -41,6 +41,7 @@ def _header(path: Path) -> tuple[str, ...]:
         ("method-d", {"camera": "body", "best_target_reuse": True, "profit_sharing": True}),
         ("method-e", {"profit_sharing": True, "double_dqn": True}),
         ("method-f", {"profit_sharing": True, "ps_until_test": 1}),
+        ("method-g", {"best_target_reuse": True, "reuse_measure": "probe", "probe_starts": True}),
     ],
 )
 def test_every_method_runs_and_writes_the_layout(
@@ -62,6 +63,7 @@ def test_every_method_runs_and_writes_the_layout(
     assert _header(rdir / "evals.csv") == store.EVALS_COLUMNS
     assert _header(rdir / "train.csv") == store.TRAIN_COLUMNS
     assert _header(rdir / "trajectories.csv") == store.TRAJECTORY_COLUMNS
+    assert _header(rdir / "probe.csv") == store.PROBE_COLUMNS  # on by default
     with open(rdir / "evals.csv", newline="") as f:
         evals = list(csv.DictReader(f))
     assert [int(r["test"]) for r in evals] == [1, 2]

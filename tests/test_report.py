@@ -356,7 +356,7 @@ def test_c5_uses_the_evaluation_from_every_start_when_all_four_methods_have_it(
     assert "final tests" in c5.statistic
     write_eval(tmp_path, "method-d", "figure8", seeds, lambda s, i: False, lambda s, i: (3, 3))
     c5 = next(c for c in evaluate_claims(tmp_path) if c.key == "C5")
-    assert "every test start of the figure8" in c5.statistic
+    assert "test starts of the figure8 course that need no reversing" in c5.statistic
     assert c5.estimate == pytest.approx(1.0)  # all of (a)+(b) collide, none of (c)+(d)
     assert c5.seeds == "10 vs 10"
     assert c5.verdict == "supported"

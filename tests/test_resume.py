@@ -96,6 +96,12 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
     assert (rdir / "DONE").is_file()
     for name in ("evals.csv", "train.csv", "trajectories.csv"):
         assert _rows(rdir / name) == _rows(uninterrupted / name), name
+    # the probe's rows too, but for its wall times
+    probe = [{k: v for k, v in r.items() if k != "seconds"} for r in _rows(rdir / "probe.csv")]
+    whole = [
+        {k: v for k, v in r.items() if k != "seconds"} for r in _rows(uninterrupted / "probe.csv")
+    ]
+    assert probe == whole and len(probe) == 4 * 24
     assert len(_rows(rdir / "evals.csv")) == 4
     a = torch.load(rdir / "model.pt", weights_only=True)
     b = torch.load(uninterrupted / "model.pt", weights_only=True)

@@ -204,6 +204,17 @@ def plot_study(study: Study, study_out: Path) -> list[Path]:
         scores, measure = test_scores(runs, evals) if runs else (evals, "")
         for j, m in enumerate(methods):
             ax = axes[i][j]
+            if m not in cell.methods:
+                ax.text(
+                    0.5,
+                    0.5,
+                    "not in this cell",
+                    ha="center",
+                    va="center",
+                    transform=ax.transAxes,
+                    fontsize=7,
+                    color="0.4",
+                )
             if (evals["method"] == m).any():
                 x, values, _ = reward_matrix(evals, m)
                 ax.plot(x, np.nanmean(values, axis=0), "-", color="#1f77b4", lw=1.2)
