@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from dqnrobot.config import Config
-from dqnrobot.experiment import store
+from dqnrobot.experiment import faults, store
 from dqnrobot.experiment.rollout import greedy_episode
 
 #: Progress callback: receives a dict with ``seed, step, total_steps, test, num_tests,
@@ -128,7 +128,9 @@ def train_seed(
         run_dir.mkdir(parents=True, exist_ok=True)
         ckpt_path = run_dir / store.CHECKPOINT_PT
         ckpt = store.load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
+        identity = faults.run_identity(method, seed, config.to_dict())
         if ckpt is None:
+            faults.check_fresh(run_dir)  # a deleted checkpoint is no reason to start afresh
             # No checkpoint: whatever rows a killed first attempt left are thrown away.
             for name in (store.EVALS_CSV, store.TRAIN_CSV, store.TRAJECTORIES_CSV):
                 (run_dir / name).unlink(missing_ok=True)
@@ -137,6 +139,8 @@ def train_seed(
                 store.config_record(config.to_dict(), method, seed, protocol),
             )
         else:
+            # This run's checkpoint, CSVs that hold its rows: checked before anything is cut.
+            faults.check_resume(run_dir, ckpt, identity, ckpt["test"])
             # Rows written after the checkpoint are cut off; the loop writes them again, the same.
             for name, length in ckpt["csv_sizes"].items():
                 store.truncate_to(run_dir / name, length)
@@ -280,6 +284,7 @@ def train_seed(
                 store.save_checkpoint(
                     ckpt_path,
                     {
+                        "run": identity,
                         "step": step,
                         "test": test,
                         "episode": episode,

@@ -21,7 +21,7 @@ from typing import Any
 
 from dqnrobot.config import Config, load_config, method_name
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment import faults, store
 
 
 @dataclass(frozen=True)
@@ -175,6 +175,7 @@ def _prepare(
             if why:
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
             if store.is_done(rdir):
+                faults.check_finished(rdir, config.num_tests)  # DONE over a damaged run
                 _say(
                     f"{name} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
                     f"--force trains it afresh"

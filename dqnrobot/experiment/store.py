@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import faults
 
 CONFIG_JSON = "config.json"
 EVALS_CSV = "evals.csv"
@@ -118,6 +119,11 @@ def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except Exception as e:  # a full disk: one line naming the file; the old file stays
+        error = faults.write_failed(path, e)
+        if error is None:
+            raise
+        raise error from None
     finally:
         tmp.unlink(missing_ok=True)
     _fsync_dir(path.parent)
@@ -244,7 +250,8 @@ class CsvLog:
     def __init__(self, path: Path, columns: Sequence[str]) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
-        self._file = open(self.path, "ab")  # noqa: SIM115 - closed in close()
+        # Unbuffered: a write that fails (a full disk) leaves no bytes behind in a buffer.
+        self._file = open(self.path, "ab", buffering=0)  # noqa: SIM115 - closed in close()
         if self._file.tell() == 0:
             self._write([self.columns])
 
@@ -253,9 +260,17 @@ class CsvLog:
         writer = csv.writer(buf, lineterminator="\n")
         for row in rows:
             writer.writerow([_fmt(v) for v in row])
-        self._file.write(buf.getvalue().encode("utf-8"))
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        data = memoryview(buf.getvalue().encode("utf-8"))
+        start = self._file.tell()
+        try:
+            while data:
+                data = data[self._file.write(data) :]
+            os.fsync(self._file.fileno())
+        except OSError as e:
+            # A part of the rows may have gone in: cut it off, so the file holds whole rows.
+            os.ftruncate(self._file.fileno(), start)
+            self._file.seek(start)
+            raise faults.write_failed(self.path, e) from None
 
     def append(self, rows: Iterable[Mapping[str, Any]]) -> None:
         """Append rows (dicts with every column) in one write, then flush and fsync.
@@ -340,9 +355,14 @@ class RunLock:
             if same:
                 break
             os.close(fd)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        os.fsync(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            os.fsync(fd)
+        except OSError as e:  # a full disk
+            self.path.unlink(missing_ok=True)
+            os.close(fd)
+            raise faults.write_failed(self.path, e) from None
         self._fd = fd
 
     def release(self) -> None:
@@ -388,28 +408,35 @@ def config_record(config: dict[str, Any], method: str, seed: int, protocol: str 
         pkg_version = version("dqnrobot")
     except PackageNotFoundError:  # running from a checkout that was never installed
         pkg_version = "unknown"
-    return {
+    record = {
         "method": method,
         "seed": seed,
         "version": pkg_version,
         "protocol": protocol,
         "config": dict(config),
     }
+    # A seal over the rest, so that a hand edit is refused (read_config_record).
+    record[faults.DIGEST_KEY] = faults.config_digest(record)
+    return record
 
 
 def read_config_record(rdir: Path) -> dict[str, Any] | None:
     """The config.json of a run folder, or None when there is none.
 
     Raises:
-        DqnRobotError: when config.json exists but is not valid JSON.
+        DqnRobotError: when config.json exists but is not valid JSON, or was edited by hand.
     """
     path = Path(rdir) / CONFIG_JSON
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        record = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DqnRobotError(f"{path} is not valid JSON ({e}); move the run folder away") from None
+    if not isinstance(record, dict):
+        raise DqnRobotError(f"{path} is not a run's config record; move the run folder away")
+    faults.check_config_digest(path, record)
+    return record
 
 
 def config_mismatch(rdir: Path, config: dict[str, Any], seed: int) -> str | None:
