@@ -219,3 +219,61 @@ def run_identity(method: str, seed: int, config: Mapping[str, Any]) -> dict[str,
     config."""
     digest = hashlib.sha256(json.dumps(dict(config), sort_keys=True).encode("utf-8")).hexdigest()
     return {"method": method, "seed": seed, "config": digest}
+
+
+# --- the kernels' build lock ---------------------------------------------------------------------
+
+
+class _FlockBaton:
+    """torch's ``FileBaton`` (the lock around a C++ extension's build) on ``flock``: torch's own
+    is a file that exists while someone builds, so a process killed in that second (SIGKILL at a
+    random moment) leaves it behind and every later run waits for it forever. An flock dies with
+    its process. The ``lock`` file is still made while held, for processes without this baton;
+    one found while holding the flock is a dead process's and is removed."""
+
+    def __init__(self, lock_file_path: str, *args: Any, **kwargs: Any) -> None:
+        self.lock_file_path = lock_file_path
+        self.fd: int | None = None
+
+    def _open(self) -> int:
+        return os.open(f"{self.lock_file_path}.flock", os.O_RDWR | os.O_CREAT, 0o644)
+
+    def try_acquire(self) -> bool:
+        import fcntl
+
+        fd = self._open()
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return False
+        Path(self.lock_file_path).unlink(missing_ok=True)  # a killed builder's
+        os.close(os.open(self.lock_file_path, os.O_CREAT | os.O_WRONLY, 0o644))
+        self.fd = fd
+        return True
+
+    def wait(self) -> None:
+        import fcntl
+
+        fd = self._open()
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # until the builder is done, or dead
+        finally:
+            os.close(fd)
+
+    def release(self) -> None:
+        if self.fd is not None:
+            Path(self.lock_file_path).unlink(missing_ok=True)
+            os.close(self.fd)  # drops the flock
+            self.fd = None
+
+
+def guard_kernel_build() -> None:
+    """Make torch's extension builds (the fast path's kernels, built or checked on first use in
+    every process) safe against a process killed mid-build: see :class:`_FlockBaton`."""
+    try:
+        import torch.utils.cpp_extension as cpp_extension
+    except ImportError:  # pragma: no cover - torch always has it
+        return
+    if hasattr(cpp_extension, "FileBaton"):
+        cpp_extension.FileBaton = _FlockBaton

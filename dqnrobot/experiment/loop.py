@@ -97,6 +97,7 @@ def train_seed(
     from dqnrobot.world.track import load_track
 
     keep_freed_memory()  # ~20 % of an update was page faults (experiment/allocator.py)
+    faults.guard_kernel_build()  # a kill during the kernels' build check must not hang reruns
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
     lock = store.RunLock(run_dir)

@@ -138,6 +138,13 @@ class _Bars:
         self.progress.start()
 
     def update(self, key: str, d: dict[str, Any]) -> None:
+        if d.get("event") == "start" and d.get("step", 0) > 0:
+            # A run that resumes says from where: a rerun after a crash shows what was kept.
+            line = f"{key}: resumed from its checkpoint of test {d['test']} (step {d['step']})"
+            if self.enabled:
+                self.progress.console.print(line)
+            else:
+                _say(line)
         if not self.enabled:
             return
         task = self.tasks[key]
@@ -404,6 +411,10 @@ _SYNC_ORDER = (
 #: ... and at the end; DONE last of all.
 _FINAL_ORDER = (*_SYNC_ORDER, store.MODEL_PT, store.DONE)
 
+#: How often a run whose worker process or node died is sent out again, from the last checkpoint
+#: the driver received, before it is reported as failed (an error of the run itself is not).
+RAY_RETRIES = 2
+
 
 def _read_files(rdir: Path, names: Sequence[str]) -> dict[str, bytes]:
     return {n: (rdir / n).read_bytes() for n in names if (rdir / n).is_file()}
@@ -443,8 +454,26 @@ def _ray_task(
         try:
             train_seed(job.config, job.seed, rdir, progress, method=job.method, protocol=protocol)
         except DqnRobotError as e:
-            return {"error": str(e)}
+            # Name the driver's run folder, not this temporary copy, and the node it failed on.
+            why = str(e).replace(str(rdir), str(job.run_dir))
+            node = ray.get_runtime_context().get_node_id()[:8]
+            return {"error": f"{why} (on Ray node {node})"}
         return {"files": _read_files(rdir, _FINAL_ORDER)}
+
+
+def _ray_failure(e: BaseException) -> tuple[str, bool]:
+    """(one line for an exception from a Ray task's result, whether its process or node was
+    lost, so that sending the run out again may succeed)."""
+    import ray.exceptions as rex
+
+    if isinstance(e, rex.RayTaskError):  # the run's own code raised (not a DqnRobotError)
+        cause = e.cause if isinstance(e.cause, BaseException) else e
+        text = str(cause).strip().splitlines()
+        return f"{type(cause).__name__}: {text[-1] if text else ''}".rstrip(": "), False
+    text = str(e).strip().splitlines()
+    why = f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
+    lost = isinstance(e, rex.RayError) and not isinstance(e, rex.TaskCancelledError)
+    return why, lost
 
 
 def _run_ray(
@@ -456,7 +485,9 @@ def _run_ray(
 ) -> dict[str, str]:
     """Run the jobs as Ray tasks; returns {run key: why} of the failed ones."""
     import ray
+    import ray.exceptions
     from ray.util.queue import Empty, Queue
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     started_here = not ray.is_initialized()
     if started_here:
@@ -465,8 +496,12 @@ def _run_ray(
         cpus = int(ray.cluster_resources().get("CPU", 1))
         # jobs at a time over the cluster's CPUs; by default every run at once.
         threads = threads_per_job(min(jobs or len(todo), len(todo)), cpus=cpus)
-        q = Queue(actor_options={"num_cpus": 0})
+        # The queue lives on the driver's own node: a worker node that dies takes its runs with
+        # it (they are sent out again), never the driver's way of hearing from the others.
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        q = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": here})
         task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
+        tries: dict[str, int] = {}
         locks: list[store.RunLock] = []
         failed: dict[str, str] = {}
         bars = _Bars(progress, todo)
@@ -475,10 +510,14 @@ def _run_ray(
                 # The driver holds the lock: the results live here, whichever node trains.
                 locks.append(store.RunLock(job.run_dir))
                 locks[-1].acquire()
-            refs = {
-                task.remote(job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q): job
-                for job in todo
-            }
+
+            def submit(job: _Job) -> Any:
+                # The run's files as the driver holds them now: its last checkpoint received.
+                return task.remote(
+                    job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q
+                )
+
+            refs = {submit(job): job for job in todo}
 
             by_key = {job.key: job for job in todo}
 
@@ -488,6 +527,12 @@ def _run_ray(
                         kind, key, payload = q.get_nowait()
                     except Empty:
                         return
+                    except ray.exceptions.RayError as e:
+                        raise DqnRobotError(
+                            f"the Ray cluster lost the driver's own node "
+                            f"({type(e).__name__}); run the same command again to resume every "
+                            f"run from the last checkpoint received"
+                        ) from None
                     job = by_key[key]
                     if kind == "files":
                         try:
@@ -506,7 +551,18 @@ def _run_ray(
                     try:
                         result = ray.get(ref)
                     except Exception as e:  # a crashed task or a lost node
-                        result = {"error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                        why, lost = _ray_failure(e)
+                        n = tries.get(job.key, 0)
+                        if lost and n < RAY_RETRIES:
+                            tries[job.key] = n + 1
+                            _say(
+                                f"{job.key}: {why}; sent out again from the last checkpoint "
+                                f"received (retry {n + 1} of {RAY_RETRIES})"
+                            )
+                            drain()  # every checkpoint it sent before it died is written first
+                            refs[submit(job)] = job
+                            continue
+                        result = {"error": why}
                     if "error" in result:
                         failed[job.key] = result["error"]
                         _say(f"{job.key} failed: {result['error']}")

@@ -1,0 +1,301 @@
+"""The Ray backend on a real local cluster of two nodes (``ray.cluster_utils.Cluster``, one CPU
+each), driven by the real CLI in its own process: a worker process killed with SIGKILL, the
+driver killed with SIGKILL, a run that fails only on the worker, a node that dies.
+
+Workers' disks are not shared: where the test may (root), the cluster runs in its own mount
+namespace with an empty tmpfs over the driver's folder, so a task that read or wrote the driver's
+results folder directly would find nothing there, and whatever it wrote there would be seen
+(the test asks the nodes what they see at the end). ~2 min on 2 cores.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytest.importorskip("ray")
+
+TINY = [
+    "warmup_steps=200",
+    "test_interval=50",
+    "num_tests=3",
+    "target_update_interval=50",
+    "replay_capacity=2000",
+    "test_max_steps=50",
+    "batch_size=8",
+    "train_max_steps=100",
+]
+SETS = [a for s in TINY for a in ("--set", s)]
+CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
+HOST = Path(__file__).with_name("ray_cluster_host.py")
+# A valid course (tests/test_cli_errors.py), put where only the driver can read it.
+RING = """\
+name = "ring"
+arena = [3.0, 3.0]
+road_width = 0.60
+wall_height = 0.15
+line_width = 0.03
+start = [0.8, 0.4, 0.0]
+pieces = [
+  { straight = 1.4 }, { arc = 90, radius = 0.4 },
+  { straight = 1.4 }, { arc = 90, radius = 0.4 },
+  { straight = 1.4 }, { arc = 90, radius = 0.4 },
+  { straight = 1.4 }, { arc = 90, radius = 0.4 },
+]
+
+[starts.train]
+position = [1.5, 0.4]
+headings = [0, 180]
+
+[starts.test]
+positions = [[1.5, 0.4], [2.6, 1.5]]
+headings = [0, 180]
+"""
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+class Cluster:
+    """The host process of a two-node cluster (tests/ray_cluster_host.py)."""
+
+    def __init__(self, base: Path) -> None:
+        self.hidden = base / "driver"  # the driver's folder; the nodes see an empty tmpfs there
+        self.hidden.mkdir()
+        self.private = os.geteuid() == 0 and shutil.which("unshare") is not None
+        cmd = [sys.executable, str(HOST), str(self.hidden), "1" if self.private else "0"]
+        if self.private:
+            cmd = ["unshare", "--mount", "--propagation", "private", *cmd]
+        # RAY_TMPDIR of its own: the cluster's address file stays out of /tmp/ray, so that no
+        # other `ray.init()` on this machine connects to it by accident.
+        env = {**_env(), "RAY_TMPDIR": str(base)}
+        self.proc = subprocess.Popen(
+            cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        line = self.proc.stdout.readline()
+        if not line:
+            self.proc.wait(timeout=60)
+            pytest.skip("could not start a local Ray cluster of two nodes")
+        info = json.loads(line)
+        self.address, self.head, self.worker = info["address"], info["head"], info["worker"]
+
+    def ask(self, cmd: str) -> str:
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+        return self.proc.stdout.readline().strip()
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def base() -> Iterator[Path]:
+    # Short: Ray's unix sockets live under it, and their paths must stay under 108 bytes.
+    path = Path(tempfile.mkdtemp(prefix="dqr-", dir="/tmp"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cluster(base: Path) -> Iterator[Cluster]:
+    c = Cluster(base)
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def local(base: Path) -> Path:
+    """The same runs on the local process pool, one thread each, as the cluster's tasks run."""
+    out = base / "local"
+    cmd = [*CLI, "run", "method-d", "--seeds", "3", "--jobs", "2", "--out", str(out)]
+    subprocess.run([*cmd, "--no-progress", *SETS], check=True, env=_env(), timeout=600)
+    return out
+
+
+def _driver(c: Cluster, out: Path, *args: str) -> list[str]:
+    return [*CLI, "run", *args, "--backend", "ray", "--address", c.address, "--out", str(out)] + [
+        "--no-progress",
+        *SETS,
+    ]
+
+
+def _evals(rdir: Path) -> list[dict[str, str]]:
+    with open(rdir / "evals.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
+
+
+def _digest(rdir: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(rdir.iterdir())}
+
+
+def _wait(proc: subprocess.Popen, done: Any, what: str, timeout: float = 300) -> None:
+    deadline = time.monotonic() + timeout
+    while not done():
+        assert proc.poll() is None, f"the driver ended before {what}: {proc.communicate()[1]}"
+        assert time.monotonic() < deadline, f"no {what} in {timeout} s"
+        time.sleep(0.02)
+
+
+def _task_workers(root: int) -> list[int]:
+    """The processes under ``root`` that run a training task now (title ``ray::_ray_task``)."""
+    parent: dict[int, int] = {}
+    title: dict[int, str] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                title[int(d.name)] = (d / "cmdline").read_bytes().split(b"\0")[0].decode()
+            except (OSError, ValueError, IndexError):
+                continue
+    found = []
+    for pid, name in title.items():
+        if not name.startswith("ray::_ray_task"):
+            continue
+        p = pid
+        while p in parent and p not in (0, 1, root):
+            p = parent[p]
+        if p == root:
+            found.append(pid)
+    return found
+
+
+def _same_as_local(out: Path, local: Path, seeds: range) -> None:
+    for seed in seeds:
+        rdir, ref = out / "method-d" / f"seed-{seed}", local / "method-d" / f"seed-{seed}"
+        assert (rdir / "DONE").is_file(), rdir
+        assert sorted(p.name for p in rdir.iterdir()) == sorted(p.name for p in ref.iterdir())
+        assert _evals(rdir) == _evals(ref), rdir
+
+
+def test_a_killed_worker_process_is_sent_out_again_and_ends_as_a_local_run(
+    cluster: Cluster, local: Path
+) -> None:
+    out = cluster.hidden / "worker-killed"
+    proc = subprocess.Popen(
+        _driver(cluster, out, "method-d", "--seeds", "2"),
+        env=_env(),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # A checkpoint has come back to the driver, and a task is training: kill its process.
+    _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint")
+    _wait(proc, lambda: _task_workers(cluster.proc.pid), "task process")
+    victim = _task_workers(cluster.proc.pid)[0]
+    os.kill(victim, signal.SIGKILL)
+    err = proc.communicate(timeout=600)[1]
+    assert proc.returncode == 0, err
+    lines = [ln for ln in err.splitlines() if "sent out again" in ln]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("method-d seed ") and "WorkerCrashedError" in lines[0], lines
+    assert "(retry 1 of 2)" in lines[0]
+    _same_as_local(out, local, range(2))
+    # the same command again: every run is finished and skipped
+    r = subprocess.run(
+        _driver(cluster, out, "method-d", "--seeds", "2"),
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0 and r.stderr.count(": finished (") == 2, r.stderr
+
+
+def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
+    cluster: Cluster, local: Path
+) -> None:
+    out = cluster.hidden / "driver-killed"
+    cmd = _driver(cluster, out, "method-d", "--seeds", "3")
+    proc = subprocess.Popen(cmd, env=_env(), stderr=subprocess.PIPE, text=True)
+    runs = [out / "method-d" / f"seed-{s}" for s in range(3)]
+
+    def finished_and_resumable() -> bool:
+        done = [r for r in runs if (r / "DONE").is_file()]
+        started = [r for r in runs if (r / "checkpoint.pt").is_file() and r not in done]
+        return bool(done) and bool(started)
+
+    _wait(proc, finished_and_resumable, "finished run beside an unfinished one")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = {r: _digest(r) for r in runs if (r / "DONE").is_file()}
+    held = [r for r in runs if r not in done and (r / "checkpoint.pt").is_file()]
+
+    r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    for rdir in done:  # nothing finished is trained again
+        assert f"method-d {rdir.name.replace('-', ' ')}: finished (" in r.stderr
+        assert _digest(rdir) == done[rdir]
+    for rdir in held:  # every unfinished run goes on from the checkpoint the driver holds
+        key = f"method-d {rdir.name.replace('-', ' ')}"
+        assert f"{key}: resumed from its checkpoint" in r.stderr, r.stderr
+    _same_as_local(out, local, range(3))
+
+
+def test_a_run_that_fails_only_on_the_worker_is_one_line_and_the_others_finish(
+    cluster: Cluster, local: Path
+) -> None:
+    if not cluster.private:
+        pytest.skip("needs a mount namespace (root) to hide a file from the nodes")
+    ring = cluster.hidden / "ring.toml"
+    ring.write_text(RING)
+    method = cluster.hidden / "ringed.toml"
+    method.write_text(f'extends = "method-d"\ntrack = "{ring}"\n')
+    out = cluster.hidden / "fails"
+    r = subprocess.run(
+        _driver(cluster, out, "method-d", str(method), "--seed", "0"),
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    failed = [ln for ln in lines if ln.startswith("ringed seed 0 failed: ")]
+    assert len(failed) == 1, lines
+    assert f"course file not found: {ring}" in failed[0] and "(on Ray node " in failed[0]
+    assert lines[-1] == "error: 1 of 2 runs failed: ringed seed 0"
+    assert "Traceback" not in r.stderr
+    _same_as_local(out, local, range(1))
+    assert not (out / "ringed" / "seed-0" / "DONE").exists()
+
+
+def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
+    cluster: Cluster, local: Path
+) -> None:
+    """Last in this module: the cluster has one node left afterwards."""
+    out = cluster.hidden / "node-died"
+    proc = subprocess.Popen(
+        _driver(cluster, out, "method-d", "--seeds", "2"),
+        env=_env(),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # both runs train (one on each node) and have sent a checkpoint: then the worker node dies
+    _wait(proc, lambda: len(list(out.glob("method-d/seed-*/checkpoint.pt"))) == 2, "checkpoints")
+    assert cluster.ask("remove") == "removed"
+    err = proc.communicate(timeout=600)[1]
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "ActorDiedError" not in err
+    lines = [ln for ln in err.splitlines() if "sent out again" in ln]
+    assert len(lines) == 1 and "(retry 1 of 2)" in lines[0], err
+    _same_as_local(out, local, range(2))
+    if cluster.private:  # the nodes never saw, nor wrote into, the driver's folder
+        assert json.loads(cluster.ask("ls")) == []

@@ -1,0 +1,178 @@
+"""A soak: 8 tiny runs on the process pool, the runner killed with SIGKILL 20 times at random
+moments, then a final rerun: every run's files equal those of an uninterrupted run, and no run
+that had finished was trained again.
+
+The moments: one kill in four comes at a random time after the runner started (mostly while it
+and its workers start up); the others come at a random time, up to 0.6 s, after this attempt's
+training first changed a result file (a CSV row, a checkpoint, DONE), so that every kill lands
+somewhere in the training, its writes included, and the soak advances between kills. ~1.5-2 min
+on 2 cores."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+METHODS = ["method-a", "method-b", "method-c", "method-d"]
+SEEDS = 2  # 4 methods x 2 seeds = 8 runs
+TINY = [
+    "warmup_steps=100",
+    "test_interval=50",
+    "num_tests=6",
+    "target_update_interval=50",
+    "replay_capacity=1000",
+    "test_max_steps=40",
+    "batch_size=8",
+    "train_max_steps=100",
+]
+KILLS = 20
+CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
+
+
+def _cmd(out: Path) -> list[str]:
+    sets = [a for s in TINY for a in ("--set", s)]
+    return [*CLI, "run", *METHODS, "--seeds", str(SEEDS), "--jobs", "2", "--out", str(out)] + [
+        "--no-progress",
+        *sets,
+    ]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _runs(out: Path) -> list[Path]:
+    return [out / m / f"seed-{s}" for m in METHODS for s in range(SEEDS)]
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                kids.append(int(d.name))
+    return kids
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def _progress(out: Path) -> tuple:
+    """What changes when training advances (not config.json or locks, written at start-up)."""
+    marks = []
+    for rdir in _runs(out):
+        for name in ("train.csv", "evals.csv", "checkpoint.pt", "DONE"):
+            try:
+                st = (rdir / name).stat()
+            except OSError:
+                continue
+            marks.append((str(rdir), name, st.st_size, st.st_mtime_ns))
+    return tuple(marks)
+
+
+def _wait_for_a_moment(proc: subprocess.Popen, out: Path, rng: random.Random) -> bool:
+    """Wait for a random moment of this attempt; False when the runner ended by itself first."""
+    if rng.random() < 0.25:
+        moment = time.monotonic() + rng.uniform(0.0, 3.0)
+    else:
+        start, moment = _progress(out), None
+        while moment is None:
+            if proc.poll() is not None:
+                return False
+            if _progress(out) != start:
+                moment = time.monotonic() + rng.uniform(0.0, 0.6)
+            time.sleep(0.01)
+    while time.monotonic() < moment:
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.01)
+    return proc.poll() is None
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
+
+
+def _digest(rdir: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(rdir.iterdir())}
+
+
+def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
+    tmp_path: Path,
+) -> None:
+    whole = tmp_path / "whole"
+    subprocess.run(_cmd(whole), check=True, env=_env(), capture_output=True, timeout=600)
+
+    out = tmp_path / "soak"
+    rng = random.Random(16)
+    kills = resumes = 0
+    finished: dict[Path, dict[str, str]] = {}  # run -> its files when first seen finished
+    attempts = 0
+    while kills < KILLS:
+        attempts += 1
+        log = tmp_path / f"attempt-{attempts}.err"
+        with open(log, "w") as err:
+            proc = subprocess.Popen(_cmd(out), env=_env(), stderr=err)
+            if _wait_for_a_moment(proc, out, rng):
+                kids = _children(proc.pid)
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                kills += 1
+                deadline = time.monotonic() + 60  # its workers die with it (PR_SET_PDEATHSIG)
+                while not all(_gone(k) for k in kids):
+                    assert time.monotonic() < deadline, "a worker outlived its killed runner"
+                    time.sleep(0.02)
+            proc.wait()
+        text = log.read_text()
+        resumes += text.count(": resumed from its checkpoint of test ")
+        assert "Traceback" not in text, text
+        if proc.returncode == 0:  # everything finished before the kill came: start over
+            pytest.fail(f"the soak finished before {KILLS} kills; make the protocol longer")
+        assert proc.returncode == -signal.SIGKILL, text
+        for rdir in _runs(out):
+            if (rdir / "DONE").is_file():
+                finished.setdefault(rdir, _digest(rdir))
+
+    r = subprocess.run(_cmd(out), env=_env(), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    resumes += r.stderr.count(": resumed from its checkpoint of test ")
+    skipped = r.stderr.count(": finished (")
+    print(
+        f"soak: {kills} kills in {attempts} attempts, {resumes} resumes, "
+        f"{len(finished)} runs finished during the kills ({skipped} skipped by the final rerun), "
+        f"{len(_runs(out))} runs checked"
+    )
+    assert resumes >= 3, "the kills never landed after a checkpoint: the soak tested nothing"
+    for rdir, files in finished.items():
+        assert _digest(rdir) == files, f"{rdir} was finished and then trained again"
+    for rdir in _runs(out):
+        ref = whole / rdir.relative_to(out)
+        assert sorted(p.name for p in rdir.iterdir()) == sorted(p.name for p in ref.iterdir())
+        assert (rdir / "config.json").read_bytes() == (ref / "config.json").read_bytes()
+        for name in ("evals.csv", "train.csv", "trajectories.csv"):
+            assert _rows(rdir / name) == _rows(ref / name), (rdir, name)
+        a = torch.load(rdir / "model.pt", weights_only=True)
+        b = torch.load(ref / "model.pt", weights_only=True)
+        for part in ("online", "target"):
+            for k in a[part]:
+                assert torch.equal(a[part][k], b[part][k]), (rdir, part, k)
+        assert (a["best_target"] is None) == (b["best_target"] is None)
