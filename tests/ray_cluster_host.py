@@ -3,9 +3,9 @@
 
 Usage: ``python ray_cluster_host.py HIDDEN PRIVATE``. With PRIVATE = 1 it first mounts an empty
 tmpfs over HIDDEN (in its own mount namespace: the nodes see that, the driver the real folder).
-Prints one JSON line (address, head and worker node ids), then obeys lines on stdin:
-``remove`` (kill the worker node's processes), ``ls`` (a JSON list of the files the nodes see
-under HIDDEN); end of input shuts the cluster down.
+Prints one JSON line (address, head and worker node ids, the worker node's raylet pid), then
+obeys lines on stdin: ``remove`` (kill the worker node's processes), ``ls`` (a JSON list of the
+files the nodes see under HIDDEN); end of input shuts the cluster down.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ def main() -> None:
     )
     worker = cluster.add_node(**node)
     cluster.wait_for_nodes()
-    ids = {"head": cluster.head_node.unique_id, "worker": worker.unique_id}
+    raylet = worker.all_processes["raylet"][0].process.pid
+    ids = {"head": cluster.head_node.unique_id, "worker": worker.unique_id, "raylet": raylet}
     print(json.dumps({"address": cluster.address, **ids}), flush=True)
     try:
         for line in sys.stdin:

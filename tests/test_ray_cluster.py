@@ -67,7 +67,9 @@ headings = [0, 180]
 
 
 def _env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1"}
+    # The test cluster runs without token authentication (Cluster(enable_token_auth=False)): its
+    # drivers must be told so.
+    return {**os.environ, "OMP_NUM_THREADS": "1", "RAY_AUTH_MODE": "disabled"}
 
 
 class Cluster:
@@ -92,6 +94,7 @@ class Cluster:
             pytest.skip("could not start a local Ray cluster of two nodes")
         info = json.loads(line)
         self.address, self.head, self.worker = info["address"], info["head"], info["worker"]
+        self.worker_raylet = info["raylet"]
 
     def ask(self, cmd: str) -> str:
         self.proc.stdin.write(cmd + "\n")
@@ -288,8 +291,12 @@ def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
         stderr=subprocess.PIPE,
         text=True,
     )
-    # both runs train (one on each node) and have sent a checkpoint: then the worker node dies
-    _wait(proc, lambda: len(list(out.glob("method-d/seed-*/checkpoint.pt"))) == 2, "checkpoints")
+    # A checkpoint has come back and a run trains on the worker node: freeze that run's process
+    # (so that it cannot finish while the node goes down), then kill the node's processes.
+    _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint")
+    _wait(proc, lambda: _task_workers(cluster.worker_raylet), "task on the worker node")
+    for pid in _task_workers(cluster.worker_raylet):
+        os.kill(pid, signal.SIGSTOP)
     assert cluster.ask("remove") == "removed"
     err = proc.communicate(timeout=600)[1]
     assert proc.returncode == 0, err
