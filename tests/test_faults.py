@@ -272,3 +272,35 @@ def test_a_damaged_run_with_force_is_moved_aside_not_deleted(tmp_path: Path, who
     (old,) = [p for p in rdir.parent.iterdir() if p.name.startswith("seed-0.old-")]
     assert _digest(old) == kept
     assert _rows(rdir / "evals.csv") == _rows(whole / "method-d" / "seed-0" / "evals.csv")
+
+
+# --- the kernels' build lock ---------------------------------------------------------------------
+
+
+def test_a_build_lock_left_by_a_killed_process_does_not_hang_the_next(tmp_path: Path) -> None:
+    """torch's own baton is a file that a SIGKILL leaves behind (then every later build check
+    waits for it forever); the runs use one on flock, which dies with its process."""
+    import torch.utils.cpp_extension as cpp_extension
+
+    from dqnrobot.experiment import faults
+
+    faults.guard_kernel_build()
+    assert cpp_extension.FileBaton is faults._FlockBaton
+    lock = tmp_path / "lock"
+    code = (
+        "import sys, time; from dqnrobot.experiment.faults import _FlockBaton; "
+        f"assert _FlockBaton({str(lock)!r}).try_acquire(); print('held', flush=True); "
+        "time.sleep(60)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    assert lock.is_file()  # what torch's own baton waits on
+    assert not faults._FlockBaton(str(lock)).try_acquire()  # held by a live process: wait
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    assert lock.is_file()  # left behind, as by torch's baton
+    faults._FlockBaton(str(lock)).wait()  # returns: the holder is dead
+    baton = faults._FlockBaton(str(lock))
+    assert baton.try_acquire()
+    baton.release()
+    assert not lock.exists()
