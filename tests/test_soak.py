@@ -166,6 +166,8 @@ def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
         assert _digest(rdir) == files, f"{rdir} was finished and then trained again"
     for rdir in _runs(out):
         ref = whole / rdir.relative_to(out)
+        # no temporary file of a killed writer is left, no lock file of a killed runner
+        assert not list(rdir.parent.glob(".seed-*.lock")), rdir.parent
         assert sorted(p.name for p in rdir.iterdir()) == sorted(p.name for p in ref.iterdir())
         assert (rdir / "config.json").read_bytes() == (ref / "config.json").read_bytes()
         for name in ("evals.csv", "train.csv", "trajectories.csv"):

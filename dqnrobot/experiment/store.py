@@ -364,6 +364,11 @@ class RunLock:
             os.close(fd)
             raise faults.write_failed(self.path, e) from None
         self._fd = fd
+        # Only the lock's holder writes into the folder, so a temporary file there now is one
+        # that a killed writer never renamed into place (up to a whole checkpoint): drop it.
+        if self.rdir.is_dir():
+            for tmp in self.rdir.glob(".*.tmp-*"):
+                tmp.unlink(missing_ok=True)
 
     def release(self) -> None:
         """Remove the lock file, then drop the lock (in this order, see :meth:`acquire`)."""
