@@ -26,6 +26,8 @@ from typing import Any
 
 import pytest
 
+from dqnrobot.experiment import store
+
 pytest.importorskip("ray")
 
 TINY = [
@@ -239,16 +241,20 @@ def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = {r: _digest(r) for r in runs if (r / "DONE").is_file()}
-    held = [r for r in runs if r not in done and (r / "checkpoint.pt").is_file()]
+    held = {
+        r: store.load_checkpoint(r / "checkpoint.pt")["test"]
+        for r in runs
+        if r not in done and (r / "checkpoint.pt").is_file()
+    }
 
     r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     for rdir in done:  # nothing finished is trained again
         assert f"method-d {rdir.name.replace('-', ' ')}: finished (" in r.stderr
         assert _digest(rdir) == done[rdir]
-    for rdir in held:  # every unfinished run goes on from the checkpoint the driver holds
+    for rdir, test in held.items():  # each unfinished run goes on from the last checkpoint held
         key = f"method-d {rdir.name.replace('-', ' ')}"
-        assert f"{key}: resumed from its checkpoint" in r.stderr, r.stderr
+        assert f"{key}: resumed from its checkpoint of test {test} " in r.stderr, r.stderr
     _same_as_local(out, local, range(3))
 
 
@@ -299,6 +305,7 @@ def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
         os.kill(pid, signal.SIGSTOP)
     assert cluster.ask("remove") == "removed"
     err = proc.communicate(timeout=600)[1]
+    print(err)
     assert proc.returncode == 0, err
     assert "Traceback" not in err and "ActorDiedError" not in err
     lines = [ln for ln in err.splitlines() if "sent out again" in ln]

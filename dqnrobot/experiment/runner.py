@@ -471,7 +471,8 @@ def _ray_failure(e: BaseException) -> tuple[str, bool]:
         text = str(cause).strip().splitlines()
         return f"{type(cause).__name__}: {text[-1] if text else ''}".rstrip(": "), False
     text = str(e).strip().splitlines()
-    why = f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
+    # Ray's first line goes on about what to look at next: its first sentence says what happened.
+    why = f"{type(e).__name__}: {text[0].split('. ')[0] if text else ''}".rstrip(": .")
     lost = isinstance(e, rex.RayError) and not isinstance(e, rex.TaskCancelledError)
     return why, lost
 
@@ -521,6 +522,10 @@ def _run_ray(
 
             by_key = {job.key: job for job in todo}
 
+            # The files a run sent after each test, oldest first, written once they have arrived:
+            # never waited for, so that files lost with a dead node hold nothing up.
+            pending: dict[str, list[Any]] = {}
+
             def drain() -> None:
                 while True:
                     try:
@@ -533,21 +538,32 @@ def _run_ray(
                             f"({type(e).__name__}); run the same command again to resume every "
                             f"run from the last checkpoint received"
                         ) from None
-                    job = by_key[key]
                     if kind == "files":
-                        try:
-                            files = ray.get(payload, timeout=60)
-                        except Exception:  # its task ended and took the object along:
-                            continue  # its final result brings the same files
-                        _write_files(job.run_dir, files, _SYNC_ORDER)
+                        pending.setdefault(key, []).append(payload)
                     else:
                         bars.update(key, payload)
+
+            def write_arrived() -> None:
+                for key, fifo in pending.items():
+                    while fifo:
+                        arrived, _ = ray.wait(fifo[:1], timeout=0)
+                        if not arrived:
+                            break
+                        try:
+                            files = ray.get(fifo.pop(0), timeout=60)
+                        except Exception:  # its task ended and took the object along:
+                            continue  # its final result brings the same files
+                        _write_files(by_key[key].run_dir, files, _SYNC_ORDER)
 
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
                 drain()
+                write_arrived()
                 for ref in ready:
                     job = refs.pop(ref)
+                    # Its result brings the run's latest files; what it sent before is done with
+                    # (and owned by a process that may be gone).
+                    pending.pop(job.key, None)
                     try:
                         result = ray.get(ref)
                     except Exception as e:  # a crashed task or a lost node
@@ -559,7 +575,6 @@ def _run_ray(
                                 f"{job.key}: {why}; sent out again from the last checkpoint "
                                 f"received (retry {n + 1} of {RAY_RETRIES})"
                             )
-                            drain()  # every checkpoint it sent before it died is written first
                             refs[submit(job)] = job
                             continue
                         result = {"error": why}
