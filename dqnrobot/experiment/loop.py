@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from dqnrobot.config import Config
-from dqnrobot.experiment import store
+from dqnrobot.experiment import faults, store
 from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.experiment.probe import probe_score, run_probe
 from dqnrobot.experiment.rollout import greedy_episode
@@ -100,6 +100,7 @@ def train_seed(
     from dqnrobot.world.track import load_track
 
     keep_freed_memory()  # ~20 % of an update was page faults (experiment/allocator.py)
+    faults.guard_kernel_build()  # a kill during the kernels' build check must not hang reruns
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
     lock = store.RunLock(run_dir)
@@ -137,7 +138,12 @@ def train_seed(
         run_dir.mkdir(parents=True, exist_ok=True)
         ckpt_path = run_dir / store.CHECKPOINT_PT
         ckpt = store.load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
+        # The config the run was made with: its config.json, which config_mismatch has matched
+        # with this one (a key added since the run began is absent there, at its default here).
+        record = store.read_config_record(run_dir) if ckpt is not None else None
+        identity = faults.run_identity(method, seed, (record or {}).get("config", config.to_dict()))
         if ckpt is None:
+            faults.check_fresh(run_dir)  # a deleted checkpoint is no reason to start afresh
             # No checkpoint: whatever rows a killed first attempt left are thrown away.
             for name in logs:
                 (run_dir / name).unlink(missing_ok=True)
@@ -146,6 +152,8 @@ def train_seed(
                 store.config_record(config.to_dict(), method, seed, protocol),
             )
         else:
+            # This run's checkpoint, CSVs that hold its rows: checked before anything is cut.
+            faults.check_resume(run_dir, ckpt, identity, ckpt["test"])
             # Rows written after the checkpoint are cut off; the loop writes them again, the same.
             for name, length in ckpt["csv_sizes"].items():
                 store.truncate_to(run_dir / name, length)
@@ -316,6 +324,7 @@ def train_seed(
                 store.save_checkpoint(
                     ckpt_path,
                     {
+                        "run": identity,
                         "step": step,
                         "test": test,
                         "episode": episode,

@@ -21,7 +21,7 @@ from typing import Any
 
 from dqnrobot.config import Config, load_config, method_name
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment import faults, store
 
 
 @dataclass(frozen=True)
@@ -158,6 +158,13 @@ class _Bars:
         self.progress.start()
 
     def update(self, key: str, d: dict[str, Any]) -> None:
+        if d.get("event") == "start" and d.get("step", 0) > 0:
+            # A run that resumes says from where: a rerun after a crash shows what was kept.
+            line = f"{key}: resumed from its checkpoint of test {d['test']} (step {d['step']})"
+            if self.enabled:
+                self.progress.console.print(line)
+            else:
+                _say(line)
         if not self.enabled:
             return
         task = self.tasks[key]
@@ -195,6 +202,7 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[_Job],
             if why:
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
             if store.is_done(rdir):
+                faults.check_finished(rdir, config.num_tests)  # DONE over a damaged run
                 _say(
                     f"{label} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
                     f"--force trains it afresh"
@@ -445,6 +453,10 @@ _SYNC_ORDER = (
 #: ... and at the end; DONE last of all.
 _FINAL_ORDER = (*_SYNC_ORDER, store.MODEL_PT, store.DONE)
 
+#: How often a run whose worker process or node died is sent out again, from the last checkpoint
+#: the driver received, before it is reported as failed (an error of the run itself is not).
+RAY_RETRIES = 2
+
 
 def _read_files(rdir: Path, names: Sequence[str]) -> dict[str, bytes]:
     return {n: (rdir / n).read_bytes() for n in names if (rdir / n).is_file()}
@@ -484,8 +496,27 @@ def _ray_task(
         try:
             train_seed(job.config, job.seed, rdir, progress, method=job.method, protocol=protocol)
         except DqnRobotError as e:
-            return {"error": str(e)}
+            # Name the driver's run folder, not this temporary copy, and the node it failed on.
+            why = str(e).replace(str(rdir), str(job.run_dir))
+            node = ray.get_runtime_context().get_node_id()[:8]
+            return {"error": f"{why} (on Ray node {node})"}
         return {"files": _read_files(rdir, _FINAL_ORDER)}
+
+
+def _ray_failure(e: BaseException) -> tuple[str, bool]:
+    """(one line for an exception from a Ray task's result, whether its process or node was
+    lost, so that sending the run out again may succeed)."""
+    import ray.exceptions as rex
+
+    if isinstance(e, rex.RayTaskError):  # the run's own code raised (not a DqnRobotError)
+        cause = e.cause if isinstance(e.cause, BaseException) else e
+        text = str(cause).strip().splitlines()
+        return f"{type(cause).__name__}: {text[-1] if text else ''}".rstrip(": "), False
+    text = str(e).strip().splitlines()
+    # Ray's first line goes on about what to look at next: its first sentence says what happened.
+    why = f"{type(e).__name__}: {text[0].split('. ')[0] if text else ''}".rstrip(": .")
+    lost = isinstance(e, rex.RayError) and not isinstance(e, rex.TaskCancelledError)
+    return why, lost
 
 
 def _run_ray(
@@ -497,7 +528,9 @@ def _run_ray(
 ) -> dict[str, str]:
     """Run the jobs as Ray tasks; returns {run key: why} of the failed ones."""
     import ray
+    import ray.exceptions
     from ray.util.queue import Empty, Queue
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     started_here = not ray.is_initialized()
     if started_here:
@@ -506,8 +539,12 @@ def _run_ray(
         cpus = int(ray.cluster_resources().get("CPU", 1))
         # jobs at a time over the cluster's CPUs; by default every run at once.
         threads = threads_per_job(min(jobs or len(todo), len(todo)), cpus=cpus)
-        q = Queue(actor_options={"num_cpus": 0})
+        # The queue lives on the driver's own node: a worker node that dies takes its runs with
+        # it (they are sent out again), never the driver's way of hearing from the others.
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        q = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": here})
         task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
+        tries: dict[str, int] = {}
         locks: list[store.RunLock] = []
         failed: dict[str, str] = {}
         bars = _Bars(progress, todo)
@@ -516,12 +553,20 @@ def _run_ray(
                 # The driver holds the lock: the results live here, whichever node trains.
                 locks.append(store.RunLock(job.run_dir))
                 locks[-1].acquire()
-            refs = {
-                task.remote(job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q): job
-                for job in todo
-            }
+
+            def submit(job: _Job) -> Any:
+                # The run's files as the driver holds them now: its last checkpoint received.
+                return task.remote(
+                    job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q
+                )
+
+            refs = {submit(job): job for job in todo}
 
             by_key = {job.key: job for job in todo}
+
+            # The files a run sent after each test, oldest first, written once they have arrived:
+            # never waited for, so that files lost with a dead node hold nothing up.
+            pending: dict[str, list[Any]] = {}
 
             def drain() -> None:
                 while True:
@@ -529,25 +574,52 @@ def _run_ray(
                         kind, key, payload = q.get_nowait()
                     except Empty:
                         return
-                    job = by_key[key]
+                    except ray.exceptions.RayError as e:
+                        raise DqnRobotError(
+                            f"the Ray cluster lost the driver's own node "
+                            f"({type(e).__name__}); run the same command again to resume every "
+                            f"run from the last checkpoint received"
+                        ) from None
                     if kind == "files":
-                        try:
-                            files = ray.get(payload, timeout=60)
-                        except Exception:  # its task ended and took the object along:
-                            continue  # its final result brings the same files
-                        _write_files(job.run_dir, files, _SYNC_ORDER)
+                        pending.setdefault(key, []).append(payload)
                     else:
                         bars.update(key, payload)
+
+            def write_arrived() -> None:
+                for key, fifo in pending.items():
+                    while fifo:
+                        arrived, _ = ray.wait(fifo[:1], timeout=0)
+                        if not arrived:
+                            break
+                        try:
+                            files = ray.get(fifo.pop(0), timeout=60)
+                        except Exception:  # its task ended and took the object along:
+                            continue  # its final result brings the same files
+                        _write_files(by_key[key].run_dir, files, _SYNC_ORDER)
 
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
                 drain()
+                write_arrived()
                 for ref in ready:
                     job = refs.pop(ref)
+                    # Its result brings the run's latest files; what it sent before is done with
+                    # (and owned by a process that may be gone).
+                    pending.pop(job.key, None)
                     try:
                         result = ray.get(ref)
                     except Exception as e:  # a crashed task or a lost node
-                        result = {"error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                        why, lost = _ray_failure(e)
+                        n = tries.get(job.key, 0)
+                        if lost and n < RAY_RETRIES:
+                            tries[job.key] = n + 1
+                            _say(
+                                f"{job.key}: {why}; sent out again from the last checkpoint "
+                                f"received (retry {n + 1} of {RAY_RETRIES})"
+                            )
+                            refs[submit(job)] = job
+                            continue
+                        result = {"error": why}
                     if "error" in result:
                         failed[job.key] = result["error"]
                         _say(f"{job.key} failed: {result['error']}")
