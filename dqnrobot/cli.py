@@ -179,5 +179,16 @@ def bench_train(
     _bench(json_path=json_path, quick=quick)
 
 
+@bench_app.command("verify")
+@_clean_errors
+def bench_verify() -> None:
+    """Check each fast-path CPU kernel against the PyTorch operators, one line per kernel; exit
+    status 1 when one this CPU can run differs (training then takes the operators)."""
+    from dqnrobot.bench.verify import bench_verify as _verify
+
+    if not _verify():
+        raise typer.Exit(1)
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app(sys.argv[1:])

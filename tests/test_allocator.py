@@ -6,14 +6,22 @@ import sys
 
 import pytest
 
-from dqnrobot.experiment import allocator
+from dqnrobot.agent.engine import allocator
 
 SCRIPT = """
 import resource, sys, torch
 torch.set_num_threads(1)
+import dqnrobot.agent.engine.cpu as cpu
 if sys.argv[1] == "1":
-    from dqnrobot.experiment.allocator import keep_freed_memory
-    assert keep_freed_memory()
+    assert cpu.keep_freed_memory()
+else:  # the CPU engine sets the allocator itself: leave glibc's defaults this time
+    cpu.keep_freed_memory = lambda: False
+    # and skip the kernels' self-checks: their freed multi-MB probes would raise glibc's
+    # dynamic mmap threshold before the first update, hiding what the defaults do in a process
+    # that frees no such block before training
+    from dqnrobot.agent.engine import kernels
+    kernels.module()
+    kernels._results = dict.fromkeys(kernels.CHECKS, "ok")
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import load_config

@@ -69,7 +69,7 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     _, _, per_round = _update_counts(quick=True)
     assert out["target_forwards_per_update"] == pytest.approx(32 / DRAWS_PER_TARGET, rel=0.05)
     assert out["target_cache_hit_rate"] == pytest.approx(1 - 1 / per_round)
-    assert isinstance(out["fused_kernels"], bool)
+    assert out["engine"]["name"] == "cpu-bf16" and isinstance(out["engine"]["kernels"], list)
 
 
 def test_baseline_is_the_papers_update() -> None:

@@ -2,12 +2,14 @@
 the fp32 reference: same initial weights, same batches, a few hundred updates, then losses and
 Q-values compared with the tolerances stated below (docs/choices/speed.md has the measured gaps)."""
 
+import copy
 import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
+from dqnrobot.agent.engine.cpu import layers
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.agent.network import QNetwork
 from dqnrobot.agent.replay import ReplayMemory
@@ -52,18 +54,20 @@ def memory() -> ReplayMemory:
 def test_same_function_at_init() -> None:
     torch.manual_seed(0)
     ref = QNetwork()
-    fast = QNetwork(precision="bf16")
-    fast.load_state_dict(ref.state_dict())
+    fast = copy.deepcopy(ref).to(memory_format=torch.channels_last)  # the CPU engine's layout
     x = torch.randint(0, 256, (16, 2, 30, 50), dtype=torch.uint8)
-    q_ref, q_fast = ref(x), fast(x)
+    with torch.no_grad():
+        q_ref = ref(x)
+        q_fast = layers([p.to(torch.bfloat16) for p in fast.parameters()], x)
     assert q_fast.dtype == torch.float32 and q_fast.shape == (16, 4)
     # bf16 keeps 8 bits of mantissa: ~0.4 % relative error per rounding, a few roundings deep
     scale = q_ref.abs().max().item()
     assert (q_fast - q_ref).abs().max().item() <= 0.02 * scale
     assert not torch.equal(q_fast, q_ref)  # it really is another computation
     # the fast path keeps the reference's parameters, names and float32 masters
-    assert list(fast.state_dict()) == list(ref.state_dict())
-    assert all(p.dtype == torch.float32 for p in fast.parameters())
+    learner = DQNLearner(load_config("method-d"), seed=0)
+    assert list(learner.online.state_dict()) == list(ref.state_dict())
+    assert all(p.dtype == torch.float32 for p in learner.online.parameters())
 
 
 def test_fast_path_learns_like_the_reference(paper: Config, memory: ReplayMemory) -> None:

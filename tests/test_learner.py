@@ -1,3 +1,4 @@
+import copy
 import dataclasses
 import io
 
@@ -62,7 +63,7 @@ def test_init_seeds_and_target_copy(paper: Config) -> None:
     assert all(not p.requires_grad for p in a.target.parameters())
     assert a.device == torch.device("cpu")
     assert DQNLearner(paper, seed=0, device="auto").device.type in ("cpu", "cuda")
-    opt = a.optimizer.param_groups[0]
+    opt = a.engine.optimizer.param_groups[0]
     assert (opt["lr"], opt["alpha"], opt["eps"]) == (0.00025, 0.95, 0.01)
 
 
@@ -231,28 +232,37 @@ def _random_batches(n: int, size: int = 8, seed: int = 0) -> list[Batch]:
     ]
 
 
-@pytest.mark.parametrize("precision", ["bf16", "fp32"])
-def test_one_flat_rmsprop_step_is_the_per_parameter_step(paper: Config, precision: str) -> None:
-    config = cfg(paper, learning_rate=1e-3, precision=precision)
-    flat = DQNLearner(config, seed=0)
-    per_param = DQNLearner(config, seed=0)
-    per_param.optimizer = torch.optim.RMSprop(
-        per_param.online.parameters(),
-        lr=config.learning_rate,
-        alpha=config.rmsprop_alpha,
-        eps=config.rmsprop_eps,
-    )
-    for b in _random_batches(5):
-        assert flat.update(b) == per_param.update(b)
-    assert same(params(flat.online), params(per_param.online))
+def test_one_flat_rmsprop_step_is_the_per_parameter_step(paper: Config) -> None:
+    from dqnrobot.agent.engine.cpu import FlatParameters
+
+    torch.manual_seed(0)
+    per_param = QNetwork().to(memory_format=torch.channels_last)
+    flat_net = copy.deepcopy(per_param)
+    flat = FlatParameters(flat_net)
+    opts = [
+        torch.optim.RMSprop(ps, lr=1e-3, alpha=paper.rmsprop_alpha, eps=paper.rmsprop_eps)
+        for ps in (list(per_param.parameters()), [flat.data])
+    ]
+    g = torch.Generator().manual_seed(1)
+    for _ in range(4):
+        for p, q in zip(per_param.parameters(), flat_net.parameters(), strict=True):
+            p.grad = torch.randn(p.shape, generator=g).contiguous(memory_format=_layout(p))
+            q.grad.copy_(p.grad)  # into the flat gradient
+        for opt in opts:
+            opt.step()
+    assert same(params(per_param), params(flat_net))
     # every parameter is a view of the flat tensor, the gradient a view of the flat gradient
     start = 0
-    for p in flat.online.parameters():
+    for p in flat_net.parameters():
         n = p.numel()
         in_memory_order = p.grad.permute(*_memory_order(p)).reshape(-1)
-        assert torch.equal(in_memory_order, flat.flat.grad[start : start + n])
+        assert torch.equal(in_memory_order, flat.grad[start : start + n])
         start += n
-    assert start == flat.flat.data.numel() and flat.flat.grad.abs().sum() > 0
+    assert start == flat.data.numel() and flat.grad.abs().sum() > 0
+
+
+def _layout(p: torch.Tensor) -> torch.memory_format:
+    return torch.channels_last if p.dim() == 4 else torch.contiguous_format
 
 
 def _memory_order(p: torch.Tensor) -> tuple[int, ...]:
@@ -266,27 +276,3 @@ def test_a_gradient_cut_off_the_flat_tensor_is_an_error(paper: Config) -> None:
     learner.online.zero_grad(set_to_none=True)  # the new grads would no longer reach RMSProp
     with pytest.raises(RuntimeError, match="left the flat"):
         learner.update(batch)
-
-
-def test_checkpoints_with_per_parameter_optimiser_state_still_load(paper: Config) -> None:
-    config = cfg(paper, learning_rate=1e-3)
-    learner = DQNLearner(config, seed=0)
-    batches = _random_batches(6)
-    for b in batches[:3]:
-        learner.update(b)
-    state = learner.state_dict()
-    # the layout of checkpoints written before the parameters were flat: one state per parameter
-    flat_state = state["optimizer"]["state"][0]
-    old_state, start = {}, 0
-    for i, p in enumerate(learner.online.parameters()):
-        n = p.numel()
-        sq = flat_state["square_avg"][start : start + n]
-        shaped = torch.empty_like(p).copy_(sq.as_strided(p.shape, p.stride()))
-        old_state[i] = {"step": flat_state["step"].clone(), "square_avg": shaped}
-        start += n
-    group = {**state["optimizer"]["param_groups"][0], "params": list(range(len(old_state)))}
-    old = {**state, "optimizer": {"state": old_state, "param_groups": [group]}}
-    copy = DQNLearner(config, seed=5)
-    copy.load_state_dict(old)
-    for b in batches[3:]:
-        assert learner.update(b) == copy.update(b)

@@ -1,4 +1,5 @@
-"""The target-value cache changes no number and never serves a value of another target network."""
+"""The CPU engine's target-value cache changes no number and never serves a value of another
+target network."""
 
 import dataclasses
 
@@ -6,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+from dqnrobot.agent.engine import cpu
+from dqnrobot.agent.engine.cpu import FILL_CHUNK, TargetValueCache, weights_version
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.agent.network import QNetwork
 from dqnrobot.agent.replay import ReplayMemory
-from dqnrobot.agent.target_cache import FILL_CHUNK, TargetValueCache, weights_version
 from dqnrobot.agent.variants import BestTargetReuse
 from dqnrobot.config import experiments_dir, load_config
 
@@ -29,27 +31,38 @@ def memory() -> ReplayMemory:
 
 
 def test_only_the_cpu_fast_path_caches() -> None:
-    assert DQNLearner(load_config("method-d"), seed=0).cache is not None
-    assert DQNLearner(load_config("method-d", overrides=["precision='fp32'"]), seed=0).cache is None
+    assert DQNLearner(load_config("method-d"), seed=0).engine.cache is not None
+    fp32 = DQNLearner(load_config("method-d", overrides=["precision='fp32'"]), seed=0)
+    assert not fp32.engine.describe()["target_cache"]
 
 
-def test_a_state_gets_the_same_q_values_in_any_batch() -> None:
+def _bf16_net(seed: int, by_hand: bool = True, monkeypatch=None):
+    """The CPU engine's Q-values of a fresh target network, by hand or through the operators."""
+    if not by_hand:
+        monkeypatch.setattr(cpu, "BY_HAND", False)
+    learner = DQNLearner(load_config("method-d"), seed=seed)
+    return lambda states: learner.engine.q_values(learner.target, states)
+
+
+@pytest.mark.parametrize("by_hand", [True, False])
+def test_a_state_gets_the_same_q_values_in_any_batch(by_hand: bool, monkeypatch) -> None:
     # What makes caching exact on the CPU fast path: the network's output for one state does not
     # depend on the other states of its batch. (fp32's oneDNN kernels do not promise this, and
     # the fp32 reference learner does not cache.)
-    torch.manual_seed(0)
-    net = QNetwork(precision="bf16").requires_grad_(False)
+    net = _bf16_net(0, by_hand, monkeypatch)
     x = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
     full = net(x)
     for rows in ([0], [3, 4, 5], list(range(7, 23)), list(range(31, -1, -2))):
         assert torch.equal(net(x[rows]), full[rows])
 
 
-def test_a_state_gets_the_same_q_values_in_a_fill_chunk_as_alone() -> None:
+@pytest.mark.parametrize("by_hand", [True, False])
+def test_a_state_gets_the_same_q_values_in_a_fill_chunk_as_alone(
+    by_hand: bool, monkeypatch
+) -> None:
     # The cache fills itself in chunks of FILL_CHUNK states through the bf16 copy of the target
     # and serves those values to minibatches: chunk and minibatch must agree to the bit.
-    torch.manual_seed(1)
-    shadow = QNetwork(precision="bf16").to(torch.bfloat16).requires_grad_(False)
+    shadow = _bf16_net(1, by_hand, monkeypatch)
     x = torch.randint(0, 256, (FILL_CHUNK, 2, 30, 50), dtype=torch.uint8)
     chunk = shadow(x)
     for rows in ([5], list(range(16)), list(range(FILL_CHUNK - 1, 0, -4)), list(range(32, 64))):
@@ -66,7 +79,7 @@ def test_learning_with_the_cache_is_identical_to_learning_without(
     config = load_config(method)
     plain = DQNLearner(config, seed=0, target_cache=False)
     cached = DQNLearner(config, seed=0)
-    assert plain.cache is None and cached.cache is not None
+    assert plain.engine.cache is None and cached.engine.cache is not None
     got_plain, got_cached = [], []
     for i in range(120):
         if i % 40 == 0:
@@ -79,17 +92,22 @@ def test_learning_with_the_cache_is_identical_to_learning_without(
     for a, b in zip(plain.online.parameters(), cached.online.parameters(), strict=True):
         assert torch.equal(a, b)
     # 40 updates x 32 draws from 600 transitions: most values were served, not recomputed
-    assert cached.cache.hits > cached.cache.misses > 0
+    cache = cached.engine.cache
+    assert cache.hits > cache.misses > 0
     if with_memory:  # each target's first minibatch misses and fills all 600, nothing else
-        assert cached.cache.misses == 3 * 32 and cached.cache.forwarded == 3 * len(memory)
+        assert cache.misses == 3 * 32 and cache.forwarded == 3 * len(memory)
     else:
-        assert cached.cache.forwarded == cached.cache.misses
+        assert cache.forwarded == cache.misses
+
+
+def _np(net):
+    return lambda states: net(states).numpy()
 
 
 def test_a_fill_forwards_only_what_the_cache_lacks() -> None:
     rng = np.random.default_rng(2)
     mem = ReplayMemory(300, seed=0)
-    net = QNetwork(precision="bf16").requires_grad_(False)
+    net = _bf16_net(2)
     cache = TargetValueCache(capacity=300, num_actions=4)
 
     obs = rng.integers(0, 256, (2, 30, 50), dtype=np.uint8)
@@ -102,24 +120,26 @@ def test_a_fill_forwards_only_what_the_cache_lacks() -> None:
             obs = nxt
 
     def ask(batch) -> torch.Tensor:
-        return cache.target_q(net, torch.as_tensor(batch.next_obs), batch.transition_ids, mem)
+        return cache.values(
+            _np(net), (0,), torch.as_tensor(batch.next_obs), batch.transition_ids, mem
+        )
 
     add(200)
     b = mem.sample(32)
-    assert torch.equal(ask(b), net(torch.as_tensor(b.next_obs)).float())
+    assert torch.equal(ask(b), net(torch.as_tensor(b.next_obs)))
     assert cache.forwarded == 200  # the whole memory, in chunks of 128 and 72
     add(150)  # 50 evicted, 150 new
     assert cache.forwarded == 200
     newest = mem.transition(-1)
-    assert torch.equal(ask(newest), net(torch.as_tensor(newest.next_obs)).float())
+    assert torch.equal(ask(newest), net(torch.as_tensor(newest.next_obs)))
     assert cache.forwarded == 350  # only the 150 new ones
     old = mem.transition(0)
     ask(old)
     assert cache.forwarded == 350 and cache.misses == 32 + 1  # a hit: filled before
 
     with pytest.raises(ValueError, match="needs a cache of at least"):
-        TargetValueCache(capacity=100, num_actions=4).target_q(
-            net, torch.as_tensor(b.next_obs), b.transition_ids, mem
+        TargetValueCache(capacity=100, num_actions=4).values(
+            _np(net), (0,), torch.as_tensor(b.next_obs), b.transition_ids, mem
         )
 
 
@@ -129,19 +149,22 @@ def test_every_change_of_the_target_empties_the_cache(memory) -> None:
     batch = memory.sample(32)
     ids = batch.transition_ids
     next_obs = torch.as_tensor(batch.next_obs)
-    fresh = lambda: learner.target(next_obs).float()  # noqa: E731
+
+    def fresh() -> torch.Tensor:  # a forward of the target's weights as they are now
+        weights = [p.to(torch.bfloat16) for p in learner.target.parameters()]
+        return cpu.layers(weights, next_obs)
 
     def served() -> torch.Tensor:
-        return learner.cache.target_q(learner.target, next_obs, ids)
+        return learner.engine.target_values(next_obs, ids)
 
     assert torch.equal(served(), fresh())
-    misses = learner.cache.misses
-    assert torch.equal(served(), fresh()) and learner.cache.misses == misses  # all hits
+    misses = learner.engine.cache.misses
+    assert torch.equal(served(), fresh()) and learner.engine.cache.misses == misses  # all hits
 
     for _ in range(3):  # the online network moves away from the target
         learner.update(memory.sample(32))
     learner.sync_target()  # 1. a clone
-    assert torch.equal(served(), fresh()) and learner.cache.misses > misses
+    assert torch.equal(served(), fresh()) and learner.engine.cache.misses > misses
 
     reuse = BestTargetReuse(0.3)
     reuse.observe(100.0, learner.target)  # the best target so far is stored
@@ -155,9 +178,9 @@ def test_every_change_of_the_target_empties_the_cache(memory) -> None:
 
     state = learner.state_dict()  # 3. a checkpoint load into another learner
     other = DQNLearner(dataclasses.replace(config, gamma=0.5), seed=7)
-    other.cache.target_q(other.target, next_obs, ids)
+    other.engine.target_values(next_obs, ids)
     other.load_state_dict(state)
-    assert torch.equal(other.cache.target_q(other.target, next_obs, ids), after)
+    assert torch.equal(other.engine.target_values(next_obs, ids), after)
 
 
 def test_weights_version_sees_in_place_writes_and_swaps() -> None:
@@ -171,12 +194,12 @@ def test_weights_version_sees_in_place_writes_and_swaps() -> None:
 
 
 def test_cache_keys_on_transition_numbers_not_slots() -> None:
-    net = QNetwork(precision="bf16").requires_grad_(False)
+    net = _bf16_net(3)
     cache = TargetValueCache(capacity=4, num_actions=4)
     states = torch.randint(0, 256, (2, 2, 30, 50), dtype=torch.uint8)
-    first = cache.target_q(net, states, np.array([1, 2]))
+    first = cache.values(_np(net), (0,), states, np.array([1, 2]))
     # number 5 lands in the slot of number 1: a different transition, so it is forwarded
-    second = cache.target_q(net, states[[1]], np.array([5]))
+    second = cache.values(_np(net), (0,), states[[1]], np.array([5]))
     assert cache.misses == 3 and torch.equal(second[0], first[1])
-    assert torch.equal(cache.target_q(net, states[[0]], np.array([1])), net(states[[0]]))
+    assert torch.equal(cache.values(_np(net), (0,), states[[0]], np.array([1])), net(states[[0]]))
     assert cache.misses == 4

@@ -8,7 +8,9 @@ minibatch.
          = mean_j huber(y_j - Q(s_j, a_j))                  config.loss = "huber" (Mnih et al. 2015)
 
 The loop decides *when* to act, update and sync (warm-up, C); this class only does *how*.
-Arrays in, arrays out: it knows nothing about the robot's world.
+Arrays in, arrays out: it knows nothing about the robot's world. How the networks are computed
+(plain PyTorch, or the CPU engine's bf16 kernels with the same numbers every run) is the engine's
+business (agent/engine/), chosen once from the config and the machine.
 """
 
 from __future__ import annotations
@@ -21,12 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dqnrobot.agent import backprop
-from dqnrobot.agent.flat_params import FlatParameters
-from dqnrobot.agent.fused import rmsprop_step, rmsprop_step_from_grads
-from dqnrobot.agent.network import PRECISIONS, QNetwork
+from dqnrobot.agent import engine
+from dqnrobot.agent.engine import PRECISIONS
+from dqnrobot.agent.network import QNetwork
 from dqnrobot.agent.replay import Batch, ReplayMemory
-from dqnrobot.agent.target_cache import TargetValueCache
 from dqnrobot.config import Config
 from dqnrobot.errors import DqnRobotError
 
@@ -56,22 +56,16 @@ class DQNLearner:
         seed: seeds the initial weights (through a forked torch RNG, so the caller's global torch
             RNG is left untouched); the same seed gives the same initial networks.
         device: overrides ``config.device`` when given (``"cpu"``, ``"cuda"``, ``"auto"``).
-        target_cache: keep Q-hat(s', .) of replayed transitions until the target changes
-            (agent/target_cache.py) on the CPU fast path (``precision = "bf16"``), where a state's
-            Q-values do not depend on the rest of its batch, so the cache changes no value. The
-            fp32 reference and CUDA never cache: their kernels may pick another algorithm for
-            another batch size, and a cached value could then differ in the last bit.
+        target_cache: let the engine keep Q-hat(s', .) of replayed transitions until the target
+            changes (the CPU engine does, where it changes no number; off only to compare).
 
     Attributes:
         online: the network Q that is trained and that ``act`` follows.
         target: the network Q-hat that gives the targets y; a frozen copy of ``online`` taken by
             ``sync_target`` (the loop calls it every C steps).
         updates: minibatch updates done so far.
-        cache: the ``TargetValueCache``; None with ``target_cache=False``, fp32 or CUDA.
-        flat: the ``FlatParameters`` whose views ``online``'s parameters and gradients are.
-        by_hand: True where the update's gradients and the online network's forward are
-            computed by ``agent/backprop.py`` (the bf16 fast path on a CPU with AMX) instead of
-            autograd and the module: the same numbers, less overhead.
+        engine: computes Q-values, target values and the RMSProp step (agent/engine/);
+            ``engine.describe()`` says which one runs.
     """
 
     def __init__(
@@ -96,33 +90,14 @@ class DQNLearner:
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            # The weights are drawn the same way for every precision: the fast path starts from
-            # exactly the reference's initial network (tests/test_fast_path.py relies on it).
-            self.online = QNetwork(num_actions=NUM_ACTIONS, precision=config.precision).to(
-                self.device
-            )
+            self.online = QNetwork(num_actions=NUM_ACTIONS).to(self.device)
         self.target = copy.deepcopy(self.online)
         # The target only ever gives values: no gradients, and eval mode for the record (the
         # network has no dropout or batch norm, so train/eval behave the same).
         self.target.requires_grad_(False)
         self.target.eval()
-        # One flat tensor for all of Q's parameters and one for their gradients: the RMSProp step
-        # is then a handful of operator calls, the same arithmetic (agent/flat_params.py).
-        self.flat = FlatParameters(self.online)
-        self.optimizer = torch.optim.RMSprop(
-            [self.flat.data],
-            lr=config.learning_rate,
-            alpha=config.rmsprop_alpha,
-            eps=config.rmsprop_eps,
-        )
+        self.engine = engine.choose(config, self.online, self.target, self.device, target_cache)
         self.updates = 0
-        self.by_hand = backprop.available(self.online)
-        exact = config.precision == "bf16" and self.device.type == "cpu"
-        self.cache = (
-            TargetValueCache(config.replay_capacity, NUM_ACTIONS)
-            if target_cache and exact
-            else None
-        )
 
     # ------------------------------------------------------------------ acting
     def _state_tensor(self, obs: np.ndarray) -> tuple[torch.Tensor, bool]:
@@ -141,17 +116,9 @@ class DQNLearner:
             net: ``"target"`` (Q-hat, what the paper's test runs and figures 12-13 read) or
                 ``"online"`` (Q, what ``act`` follows).
         """
-        module = self._net(net)
         x, single = self._state_tensor(obs)
-        q = self._forward(module, x).cpu().numpy()
+        q = self.engine.q_values(self._net(net), x).cpu().numpy()
         return q[0] if single else q
-
-    def _forward(self, module: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        # The online network by hand where it can be (agent/backprop.py): no autocast casts, the
-        # bf16 weights are cast once per update. Any other network through its module.
-        if module is self.online and self.by_hand and x.dtype == torch.uint8:
-            return backprop.forward(self.flat.bf16(), x)[0]
-        return module(x).float()
 
     def _net(self, net: str) -> nn.Module:
         if net == "target":
@@ -215,15 +182,11 @@ class DQNLearner:
         """y = r + gamma * (1 - done) * Q-hat(s', a*), with a* = argmax Q-hat (vanilla) or
         argmax Q (Double DQN). Tensors on ``self.device``; returns float32 ``(B,)``.
 
-        ``ids`` (``Batch.transition_ids``) lets the target-value cache serve the Q-hat(s', .)
-        it already has; without them every next state is forwarded. ``memory``, the replay memory
-        the minibatch came from, lets it fill the values of the whole memory at once."""
-        if self.cache is not None and ids is not None:
-            next_q_target = self.cache.target_q(self.target, next_obs, ids, memory)
-        else:
-            next_q_target = self.target(next_obs).float()
+        ``ids`` (``Batch.transition_ids``) and ``memory`` (the replay memory the minibatch came
+        from) let the engine serve Q-hat(s', .) values it has kept."""
+        next_q_target = self.engine.target_values(next_obs, ids, memory)
         if self.double_dqn:
-            best = self._forward(self.online, next_obs).argmax(dim=1, keepdim=True)
+            best = self.engine.q_values(self.online, next_obs).argmax(dim=1, keepdim=True)
             next_value = next_q_target.gather(1, best).squeeze(1)
         else:
             next_value = next_q_target.max(dim=1).values
@@ -243,9 +206,9 @@ class DQNLearner:
 
         Args:
             batch: a ``Batch`` from ``ReplayMemory.sample`` (``dones`` = terminated only).
-            memory: the ``ReplayMemory`` that ``batch`` was drawn from. Optional; with it the
-                target-value cache computes Q-hat(s', .) for the whole memory in large chunks,
-                which is cheaper per state than the minibatch's own misses (the same numbers).
+            memory: the ``ReplayMemory`` that ``batch`` was drawn from. Optional; with it the CPU
+                engine computes Q-hat(s', .) for the whole memory in large chunks, cheaper per
+                state than the minibatch's own misses (the same numbers).
 
         Returns:
             ``(loss, mean_max_q)``: the minibatch loss before the step, and the mean over the
@@ -253,27 +216,9 @@ class DQNLearner:
         """
         obs, actions, rewards, next_obs, dones = self._batch_tensors(batch)
         y = self.td_target(rewards, next_obs, dones, batch.transition_ids, memory)
-        self.flat.check()  # every .grad still a view of the flat gradient that RMSProp reads
-        if self.by_hand:
-            # The same forward, loss and gradients as autograd's below, written out
-            # (agent/backprop.py)
-            weights = self.flat.bf16()
-            q_all, tape = backprop.forward(weights, obs, tape=True)
-            loss = self._loss(q_all, actions, y)
-            grad_q = backprop.loss_grad(self.loss_name, q_all, actions, y)
-            grads = backprop.backward(weights, tape, grad_q)
-            # .grad = grads, as AccumulateGrad leaves them in a zeroed .grad, then
-            # optimizer.step(): one pass where a kernel reproduces the bits (agent/fused.py)
-            rmsprop_step_from_grads(self.optimizer, self.flat, grads)
-        else:
-            q_all = self.online(obs).float()
-            loss = self._loss(q_all, actions, y)
-            self.flat.zero_grad()
-            loss.backward()  # accumulates in place into the zeroed views
-            # optimizer.step(), in one pass where a kernel reproduces its bits (agent/fused.py)
-            rmsprop_step(self.optimizer)
+        loss, q_all = self.engine.step(obs, lambda q: self._loss(q, actions, y))
         self.updates += 1
-        return float(loss.item()), float(q_all.detach().max(dim=1).values.mean().item())
+        return float(loss.item()), float(q_all.max(dim=1).values.mean().item())
 
     def sync_target(self) -> None:
         """Q-hat <- Q (Fig. 2: every C steps)."""
@@ -286,7 +231,7 @@ class DQNLearner:
         return {
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": self.engine.optimizer_state(),
             "updates": self.updates,
         }
 
@@ -302,24 +247,7 @@ class DQNLearner:
         try:
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])
-            self.optimizer.load_state_dict(self._flat_optimizer_state(state["optimizer"]))
+            self.engine.load_optimizer_state(state["optimizer"])
         except (RuntimeError, ValueError, KeyError) as e:
             raise DqnRobotError(f"learner checkpoint does not fit this network: {e}") from None
         self.updates = int(state["updates"])
-
-    def _flat_optimizer_state(self, opt_state: dict[str, Any]) -> dict[str, Any]:
-        """A checkpoint's RMSProp state for the flat parameter tensor. Checkpoints written before
-        the parameters were flat hold one state per parameter: they are joined, in place order."""
-        n_params = len(self.flat.params)
-        per_param = opt_state.get("param_groups", [{}])[0].get("params", [])
-        if len(per_param) != n_params or n_params == 1:
-            return opt_state
-        states = [opt_state["state"].get(i) for i in per_param]
-        group = {**opt_state["param_groups"][0], "params": [0]}
-        if any(st is None for st in states):  # no step taken yet: nothing to join
-            return {"state": {}, "param_groups": [group]}
-        flat_state = {
-            "step": states[0]["step"],
-            "square_avg": self.flat.flatten_like([st["square_avg"] for st in states]),
-        }
-        return {"state": {0: flat_state}, "param_groups": [group]}

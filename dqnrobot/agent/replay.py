@@ -37,7 +37,7 @@ class Batch(NamedTuple):
     next_obs: np.ndarray  #: (B, stack, H, W) uint8, s_{j+1}
     dones: np.ndarray  #: (B,) float32, 1.0 where s_{j+1} is terminal (a collision), else 0.0
     #: (B,) int64 transition numbers (the n-th transition ever added is number n), or None: they
-    #: name a transition for its whole life in the memory (agent/target_cache.py keys on them).
+    #: name a transition for its whole life in the memory (the CPU engine keys values on them).
     transition_ids: np.ndarray | None = None
 
 

@@ -140,7 +140,7 @@ def _interleaved(
 
 #: How many times the paper's run draws each transition while one target network lasts, with a
 #: full memory: batch 32 x C 5,000 / capacity 100,000. The update benchmark keeps this ratio, so
-#: the target-value cache (agent/target_cache.py) saves there what it saves in a real run, and
+#: the target-value cache (engine/cpu.py) saves there what it saves in a real run, and
 #: its fills forward as many states per update (memory / C = 20) as they do there.
 DRAWS_PER_TARGET = 32 * 5_000 / 100_000
 
@@ -172,9 +172,9 @@ def _update_worker(conn: Any, role: str, quick: bool) -> None:
 
     ``baseline`` is a plain script's process (glibc's default allocator); ``project`` and
     ``baseline_kept_memory`` set the allocator as ``dqnrobot run`` does
-    (experiment/allocator.py), so the last one tells how much of the gap that alone makes."""
+    (agent/engine/allocator.py), so the last one tells how much of the gap that alone makes."""
+    from dqnrobot.agent.engine.allocator import keep_freed_memory
     from dqnrobot.agent.learner import DQNLearner
-    from dqnrobot.experiment.allocator import keep_freed_memory
 
     torch.set_num_threads(THREADS)
     if role != "baseline":
@@ -186,8 +186,9 @@ def _update_worker(conn: Any, role: str, quick: bool) -> None:
         learner = DQNLearner(config, seed=0)
 
         def step() -> None:
-            if learner.updates == warm:
-                learner.cache.hits = learner.cache.misses = learner.cache.forwarded = 0
+            cache = getattr(learner.engine, "cache", None)
+            if learner.updates == warm and cache is not None:
+                cache.hits = cache.misses = cache.forwarded = 0
             if learner.updates % per_round == 0:
                 # Each round is one target's life: a clone empties the cache, and the round's
                 # first update pays for the fill of the whole memory, as after a clone in a run.
@@ -221,17 +222,17 @@ def _project_extras(
     learner: Any, memory: Any, obs: np.ndarray, config: Config, quick: bool, warm: int
 ) -> dict[str, Any]:
     """Act and sample times, and what the target-value cache did over the timed updates."""
-    from dqnrobot.agent import fused
-
     rng = np.random.default_rng(0)
     n = 20 if quick else 200
     act = _interleaved({"act": lambda: learner.act(obs, 0.0, rng)}, 5, n)
     sample = _interleaved({"sample": lambda: memory.sample(config.batch_size)}, 5, n)
-    cache = learner.cache
+    cache = getattr(learner.engine, "cache", None)
     return {
-        "target_cache_hit_rate": cache.hits / max(1, cache.hits + cache.misses),
-        "target_forwards_per_update": cache.forwarded / max(1, learner.updates - warm),
-        "fused_kernels": fused.available(),
+        "target_cache_hit_rate": cache.hits / max(1, cache.hits + cache.misses) if cache else None,
+        "target_forwards_per_update": (
+            cache.forwarded / max(1, learner.updates - warm) if cache else None
+        ),
+        "engine": learner.engine.describe(),
         "act_ms": act["act"][0],
         "sample_ms": sample["sample"][0],
     }
@@ -293,10 +294,8 @@ def _bench_updates(quick: bool) -> dict[str, Any]:
 
 
 def _bench_env(steps: int) -> dict[str, Any]:
-    try:
-        from dqnrobot.env import make_env
-    except ImportError as e:  # the env is another engineer's; say so instead of failing
-        return {"env_steps_per_s": None, "env_missing": str(e)}
+    from dqnrobot.env import make_env
+
     env = make_env("figure8", "body", max_steps=1000)
     rng = np.random.default_rng(0)
     env.reset(seed=0)
@@ -356,7 +355,7 @@ def _bench_train_loop(config: Config, quick: bool) -> dict[str, Any]:
 _RSS_SCRIPT = """
 import json, resource, sys, torch
 torch.set_num_threads(1)
-from dqnrobot.experiment.allocator import keep_freed_memory
+from dqnrobot.agent.engine.allocator import keep_freed_memory
 keep_freed_memory()  # as training does: the process keeps its peak heap
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import load_config
@@ -437,9 +436,16 @@ def _table(out: dict[str, Any]) -> str:
     lines.append(
         f"threads {out['threads']}, torch {out['torch']}, {out['cpu']} "
         f"({', '.join(out['cpu_flags'])}; torch capability {out['cpu_capability']}); "
-        f"fast-path C++ kernels: {'yes' if out.get('fused_kernels') else 'no (plain PyTorch)'}"
+        f"engine: {_engine_line(out.get('engine'))}"
     )
     return "\n".join(lines)
+
+
+def _engine_line(engine: dict[str, Any] | None) -> str:
+    if not engine:
+        return "unknown"
+    kernels = ", ".join(engine["kernels"]) or "none"
+    return f"{engine['name']}, update {engine['update']}, kernels: {kernels}"
 
 
 def bench_train(json_path: Path | None = None, quick: bool = False) -> dict[str, Any]:

@@ -93,10 +93,8 @@ def train_seed(
     from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
     from dqnrobot.env import make_env, restore, snapshot
     from dqnrobot.errors import DqnRobotError
-    from dqnrobot.experiment.allocator import keep_freed_memory
     from dqnrobot.world.track import load_track
 
-    keep_freed_memory()  # ~20 % of an update was page faults (experiment/allocator.py)
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
     lock = store.RunLock(run_dir)
@@ -134,7 +132,10 @@ def train_seed(
                 (run_dir / name).unlink(missing_ok=True)
             store.atomic_write_json(
                 run_dir / store.CONFIG_JSON,
-                store.config_record(config.to_dict(), method, seed, protocol),
+                {
+                    **store.config_record(config.to_dict(), method, seed, protocol),
+                    "engine": learner.engine.describe(),
+                },
             )
         else:
             # Rows written after the checkpoint are cut off; the loop writes them again, the same.

@@ -1,6 +1,7 @@
-"""The update written out by hand (agent/backprop.py) is autograd's update, bit for bit: a learner
-trained each way on the same minibatches keeps the same losses, weights, optimiser state and
-Q-values, and the network's forward by hand is the module's forward."""
+"""The CPU engine (agent/engine/cpu.py): its update by hand is autograd's update, bit for bit (a
+learner trained each way on the same minibatches keeps the same losses, weights, optimiser state
+and Q-values), its forward by hand is the operators' forward, its flat parameters' bf16 copy
+follows every write, and its one-pass RMSProp step is torch's."""
 
 import dataclasses
 
@@ -8,14 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from dqnrobot.agent import backprop, fused
+from dqnrobot.agent.engine import cpu, kernels
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.agent.network import QNetwork
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import Config, load_config
 
 amx_only = pytest.mark.skipif(
-    not fused.amx_available(), reason="the update by hand needs the AMX kernels"
+    not kernels.ok(*cpu.BY_HAND_KERNELS),
+    reason="the update by hand needs the AMX kernels: no AMX-BF16 here, or one failed its check",
 )
 
 
@@ -25,10 +27,10 @@ def _bits(t: torch.Tensor) -> torch.Tensor:
 
 def _pair(config: Config, monkeypatch: pytest.MonkeyPatch) -> tuple[DQNLearner, DQNLearner]:
     hand = DQNLearner(config, seed=3)
-    monkeypatch.setattr(backprop, "ENABLED", False)
+    monkeypatch.setattr(cpu, "BY_HAND", False)
     auto = DQNLearner(config, seed=3)
-    monkeypatch.setattr(backprop, "ENABLED", True)
-    assert hand.by_hand and not auto.by_hand
+    monkeypatch.setattr(cpu, "BY_HAND", True)
+    assert hand.engine.by_hand and not auto.engine.by_hand
     return hand, auto
 
 
@@ -51,45 +53,57 @@ def test_by_hand_trains_like_autograd_bit_for_bit(
             auto.sync_target()
         batch = memory.sample(batch_size)
         assert hand.update(batch, memory) == auto.update(batch, memory)
-        assert torch.equal(_bits(hand.flat.data), _bits(auto.flat.data))
+        assert torch.equal(_bits(hand.engine.flat.data), _bits(auto.engine.flat.data))
         # the next act reads the weights this update wrote (the bf16 copy follows them)
         state = batch.obs[0]
         assert np.array_equal(hand.q_values(state, "online"), auto.q_values(state, "online"))
         assert hand.act(state, 0.2, rng_hand) == auto.act(state, 0.2, rng_auto)
-    sq_hand = hand.optimizer.state[hand.flat.data]["square_avg"]
-    sq_auto = auto.optimizer.state[auto.flat.data]["square_avg"]
+    sq_hand = hand.engine.optimizer.state[hand.engine.flat.data]["square_avg"]
+    sq_auto = auto.engine.optimizer.state[auto.engine.flat.data]["square_avg"]
     assert torch.equal(_bits(sq_hand), _bits(sq_auto))
     for net in ("online", "target"):
         assert np.array_equal(hand.q_values(probe, net), auto.q_values(probe, net))
     # the weights really moved, so the comparison means something
-    assert not torch.equal(hand.flat.data, DQNLearner(config, seed=3).flat.data)
+    assert not torch.equal(hand.engine.flat.data, DQNLearner(config, seed=3).engine.flat.data)
+
+
+def _network(seed: int = 0) -> QNetwork:
+    torch.manual_seed(seed)
+    return QNetwork().to(memory_format=torch.channels_last)
 
 
 @amx_only
 @pytest.mark.parametrize("batch", [1, 7, 32, 128])
-def test_the_forward_by_hand_is_the_modules_forward(batch: int) -> None:
-    from dqnrobot.agent.flat_params import FlatParameters
-
-    torch.manual_seed(batch)
-    net = QNetwork(precision="bf16")
+def test_the_forward_by_hand_is_the_operators_forward(
+    batch: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    net = _network(batch)
     with torch.no_grad():  # weights of a trained network's spread, not just the initial ones
         for p in net.parameters():
             p.mul_(1.0 + torch.rand_like(p))
-    flat = FlatParameters(net)
+    flat = cpu.FlatParameters(net)
     x = torch.randint(0, 256, (batch, 2, 30, 50), dtype=torch.uint8)
-    q, tape = backprop.forward(flat.bf16(), x)
+    q, tape = cpu.forward(flat.bf16(), x)
+    monkeypatch.setattr(kernels, "AMX_ENABLED", False)  # the layers as oneDNN's operators
     with torch.no_grad():
-        want = net(x)
+        want = cpu.layers(flat.bf16(), x)
     assert tape is None and q.dtype == torch.float32 and q.shape == (batch, 4)
     assert torch.equal(_bits(q), _bits(want))
 
 
-def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
-    from dqnrobot.agent.flat_params import FlatParameters
+def test_the_bf16_network_computes_the_fp32_networks_function() -> None:
+    net = _network()
+    x = torch.randint(0, 256, (16, 2, 30, 50), dtype=torch.uint8)
+    with torch.no_grad():
+        want = net(x)
+        got = cpu.layers([p.to(torch.bfloat16) for p in net.parameters()], x)
+    assert got.dtype == torch.float32 and got.shape == want.shape
+    assert torch.allclose(got, want, atol=0.05, rtol=0.05)
 
-    torch.manual_seed(0)
-    net = QNetwork(precision="bf16")
-    flat = FlatParameters(net)
+
+def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
+    net = _network()
+    flat = cpu.FlatParameters(net)
 
     def same() -> bool:
         return all(
@@ -107,55 +121,59 @@ def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
     optimizer.step()
     assert same()
     # so does the one-pass kernel, which bumps the version counter as ATen's in-place ops do
-    if fused.rmsprop_available():
+    if kernels.ok("rmsprop"):
         before = flat.data._version
-        fused.rmsprop_step(optimizer)
+        kernels.module().rmsprop_step(flat.data, flat.grad, flat.grad.abs(), 0.1, 0.9, 0.01)
         assert flat.data._version > before
         assert same()
 
 
 def test_by_hand_only_where_the_amx_kernels_run(monkeypatch: pytest.MonkeyPatch) -> None:
     paper = load_config("method-d")
-    assert not DQNLearner(dataclasses.replace(paper, precision="fp32"), seed=0).by_hand
-    monkeypatch.setattr(backprop, "ENABLED", False)
-    assert not DQNLearner(paper, seed=0).by_hand
-    monkeypatch.setattr(backprop, "ENABLED", True)
-    monkeypatch.setattr(fused, "AMX_ENABLED", False)
-    assert not DQNLearner(paper, seed=0).by_hand
-    monkeypatch.setattr(fused, "AMX_ENABLED", True)
-    assert DQNLearner(paper, seed=0).by_hand == fused.amx_available()
+    fp32 = DQNLearner(dataclasses.replace(paper, precision="fp32"), seed=0)
+    assert fp32.engine.describe()["name"] == "plain"
+    monkeypatch.setattr(cpu, "BY_HAND", False)
+    assert not DQNLearner(paper, seed=0).engine.by_hand
+    monkeypatch.setattr(cpu, "BY_HAND", True)
+    monkeypatch.setattr(kernels, "AMX_ENABLED", False)
+    assert not DQNLearner(paper, seed=0).engine.by_hand
+    monkeypatch.setattr(kernels, "AMX_ENABLED", True)
+    by_hand = DQNLearner(paper, seed=0).engine.by_hand
+    assert by_hand == kernels.ok(*cpu.BY_HAND_KERNELS)
 
 
-@pytest.mark.skipif(not fused.rmsprop_available(), reason="the one-pass RMSProp is not used here")
+@pytest.mark.skipif(
+    not kernels.ok("rmsprop_bf16_grads"),
+    reason="the one-pass RMSProp from bf16 gradients is not used here (not built or check failed)",
+)
 def test_the_one_pass_step_from_bf16_gradients_is_add_then_step_then_cast() -> None:
-    from dqnrobot.agent.flat_params import FlatParameters
-
-    def setup() -> tuple[FlatParameters, torch.optim.Optimizer]:
+    def setup() -> cpu.CpuEngine:
         torch.manual_seed(0)
-        net = QNetwork(precision="bf16")
-        flat = FlatParameters(net)
+        engine = cpu.CpuEngine(QNetwork(), QNetwork(), load_config("method-d"), by_hand=False)
+        flat = engine.flat
         with torch.no_grad():  # awkward weights: denormals, exact zeros of both signs
             flat.data[:50] = 1e-39
             flat.data[50:60] = -0.0
             flat.data[60:70] = 0.0
-        opt = torch.optim.RMSprop([flat.data], lr=0.00025, alpha=0.95, eps=0.01)
         flat.grad.normal_(generator=torch.Generator().manual_seed(1))
-        opt.step()  # torch makes its state
-        return flat, opt
+        engine.optimizer.step()  # torch makes its state
+        return engine
 
     g = torch.Generator().manual_seed(2)
     grads = []
-    for p in setup()[0].params:
+    for p in setup().flat.params:
         grad = torch.randn(p.shape, generator=g) * 10.0 ** torch.randint(
             -8, 3, p.shape, generator=g
         )
         grad.view(-1)[:5] = -0.0  # AccumulateGrad's 0 + (-0) is +0
         grad.view(-1)[5:10] = 0.0
         grads.append(grad.to(torch.bfloat16).contiguous(memory_format=_layout(p)))
-    one, opt_one = setup()
-    fused.rmsprop_step_from_grads(opt_one, one, grads)
+    engine = setup()
+    one, opt_one = engine.flat, engine.optimizer
+    engine._step_from_grads(grads)
     assert one._bf16_version == one._version()  # the one pass ran: it wrote the bf16 copy too
-    ref, opt_ref = setup()
+    ref_engine = setup()
+    ref, opt_ref = ref_engine.flat, ref_engine.optimizer
     ref.zero_grad()
     for p, grad in zip(ref.params, grads, strict=True):
         p.grad.add_(grad)

@@ -1,5 +1,5 @@
 // The network's two fully connected layers on AMX: the three matrix products of their forward and
-// backward (loaded with fast_path.cpp by dqnrobot/agent/fused.py, used by agent/backprop.py):
+// backward (loaded with fast_path.cpp by dqnrobot/agent/engine/kernels.py, used by the update by hand, engine/cpu.py):
 //
 //   linear_fwd(x (M, K), W (N, K), bias (N,)) -> (M, N)  the bits of torch.addmm(bias, x, W.t())
 //   mm_tn(g (M, N), h (M, K))                 -> (N, K)  the bits of g.t().mm(h)  (weight gradient)
@@ -15,7 +15,7 @@
 // zero-padded to 32; linear_fwd then adds float(bias) (ATen's addmm hands oneDNN the bias as the
 // "sum" post-op over the bf16 output); one RNE rounding to bf16. Chunks of 16 or 8, descending
 // chunks, or the bias as the accumulators' start value each differ in a few elements per thousand
-// tests. Tested bit for bit in tests/test_fused.py (every shape the network uses, batch 1 to 128,
+// tests. Tested bit for bit in tests/test_kernels.py (every shape the network uses, batch 1 to 128,
 // odd shapes, ReLU-sparse operands).
 #include <torch/extension.h>
 

@@ -1,14 +1,11 @@
 """Keep freed memory in the process instead of handing it back to the OS after every update.
 
-Why: one minibatch update allocates and frees a few MB of activations and gradients (the first
-conv's output alone is 2 MB in bf16). glibc's malloc serves blocks that large from fresh ``mmap``
-pages, or trims them off the heap when they are freed, so every update faulted in ~800 new pages
-(1.2 ms of kernel time, and cold caches after it: ~2.5 ms of a ~12 ms update, measured with
-``getrusage`` minor faults; docs/choices/speed.md). With a high mmap and trim threshold the
-same memory is reused from one update to the next: ~25 faults per update. The cost is that the
-process keeps its peak heap (tens of MB) until it exits. (Where the AMX kernels of
-agent/fused.py run, the 2 MB activation is never written and the defaults fault only ~3-45 times
-per update, against ~0.3-6 with the thresholds; the setting matters on CPUs without AMX-BF16.)
+One minibatch update allocates and frees a few MB of activations and gradients. glibc's malloc
+serves blocks that large from fresh ``mmap`` pages, or trims them off the heap when they are
+freed, so every update would fault in hundreds of new pages (and find cold caches after them).
+With a high mmap and trim threshold the same memory is reused from one update to the next; the
+cost is that the process keeps its peak heap (tens of MB) until it exits. The CPU engine sets
+this when it is made; docs/choices/speed.md has the measurements.
 
 Only glibc has these knobs (``mallopt``); elsewhere this does nothing.
 """

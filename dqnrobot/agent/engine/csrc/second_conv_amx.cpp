@@ -1,5 +1,5 @@
 // The network's second convolution (with its pool and ReLU) and its gradients (conv 32@8x8 over 32 channels, 11 x 21
-// -> 4 x 14) on AMX (loaded with fast_path.cpp by dqnrobot/agent/fused.py):
+// -> 4 x 14) on AMX (loaded with fast_path.cpp by dqnrobot/agent/engine/kernels.py):
 //
 //   second_layer_fwd(x bf16 (B, 32, 11, 21), weight, bias, want_argmax)
 //     = pool_relu_fwd(conv2d(x, weight, bias)), the same bits (pooled bf16 (B, 32, 2, 7) + argmax);

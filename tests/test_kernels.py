@@ -1,5 +1,6 @@
-"""The fast path's C++ kernels give the plain operators' numbers bit for bit, and without them the
-same numbers come from the plain operators."""
+"""The CPU engine's C++ kernels (agent/engine/csrc, loaded and self-checked by
+agent/engine/kernels.py) give the plain operators' numbers bit for bit, and without them the same
+numbers come from the plain operators (agent/engine/ops.py)."""
 
 import warnings
 
@@ -7,12 +8,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from dqnrobot.agent import fused
+from dqnrobot.agent.engine import cpu, kernels, ops
+from dqnrobot.agent.engine.kernels import CHECKS
 
 CL = torch.channels_last
 
 pytestmark = pytest.mark.skipif(
-    not fused.available(), reason="the C++ kernels could not be built on this machine"
+    kernels.module() is None, reason="the C++ kernels could not be built on this machine"
 )
 
 
@@ -33,7 +35,7 @@ def test_pool_relu_forward_and_backward_match_aten_bit_for_bit(
     x = x.to(dtype).contiguous(memory_format=CL)
     a = x.clone().requires_grad_(True)
     b = x.clone().requires_grad_(True)
-    ya, yb = fused.pool_relu(a), _reference_pool_relu(b)
+    ya, yb = ops.pool_relu(a), _reference_pool_relu(b)
     assert ya.shape == yb.shape == (shape[0], shape[1], shape[2] // 2, shape[3] // 2)
     assert torch.equal(ya, yb)
     assert ya.is_contiguous(memory_format=CL)
@@ -46,20 +48,20 @@ def test_pool_relu_forward_and_backward_match_aten_bit_for_bit(
 
 def test_pool_relu_passes_nan_on_like_aten() -> None:
     x = torch.tensor([[[[1.0, float("nan")], [3.0, -1.0]]]]).contiguous(memory_format=CL)
-    assert torch.isnan(fused.pool_relu(x)).all() and torch.isnan(_reference_pool_relu(x)).all()
+    assert torch.isnan(ops.pool_relu(x)).all() and torch.isnan(_reference_pool_relu(x)).all()
 
 
 def test_pool_relu_without_grad_keeps_no_argmax() -> None:
     x = torch.randn(2, 4, 6, 6).contiguous(memory_format=CL)
     with torch.no_grad():
-        y = fused.pool_relu(x)
+        y = ops.pool_relu(x)
     assert y.grad_fn is None and torch.equal(y, _reference_pool_relu(x))
 
 
 def test_pool_relu_hands_other_layouts_to_aten() -> None:
     x = torch.randn(2, 4, 6, 6)  # NCHW: not the kernel's layout
-    assert torch.equal(fused.pool_relu(x), _reference_pool_relu(x))
-    assert fused.pool_relu(x.double()).dtype == torch.float64
+    assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
+    assert ops.pool_relu(x.double()).dtype == torch.float64
 
 
 def _first_conv_grads(use_kernel: bool, pixels: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -68,7 +70,7 @@ def _first_conv_grads(use_kernel: bool, pixels: torch.Tensor) -> tuple[torch.Ten
     b = (torch.randn(32) * 0.1).requires_grad_(True)
     x = (pixels.to(torch.bfloat16) * (1.0 / 255.0)).contiguous(memory_format=CL)
     wb, bb = w.to(torch.bfloat16), b.to(torch.bfloat16)
-    y = fused.first_conv(x, wb, bb, pixels, 1.0 / 255.0) if use_kernel else F.conv2d(x, wb, bb)
+    y = ops.first_conv(x, wb, bb, pixels, 1.0 / 255.0) if use_kernel else F.conv2d(x, wb, bb)
     grad = torch.randn(y.shape, generator=torch.Generator().manual_seed(1)).to(torch.bfloat16)
     y.backward(grad.contiguous(memory_format=CL))
     return y.detach(), w.grad, b.grad
@@ -86,7 +88,7 @@ def test_first_conv_weight_gradient_over_unfolded_rows_is_the_same_bits() -> Non
 
 def test_unfold_rows_holds_the_scaled_pixels() -> None:
     pixels = torch.randint(0, 256, (3, 2, 5, 11), dtype=torch.uint8)
-    rows = fused._module.unfold_rows(pixels, fused._pixel_table(1.0 / 255.0), 4)
+    rows = kernels.module().unfold_rows(pixels, kernels.pixel_table(1.0 / 255.0), 4)
     assert rows.shape == (3, 8, 5, 8) and rows.is_contiguous(memory_format=CL)
     scaled = pixels.to(torch.bfloat16) * (1.0 / 255.0)
     for c in range(2):
@@ -94,22 +96,26 @@ def test_unfold_rows_holds_the_scaled_pixels() -> None:
             assert torch.equal(rows[:, c * 4 + j], scaled[:, c, :, j : j + 8])
 
 
+def _network_run(net, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The bf16 network's Q-values of ``x`` and the fp32 weights' gradients of a weighted sum."""
+    net.zero_grad()
+    q = cpu.layers([p.to(torch.bfloat16) for p in net.parameters()], x)
+    (q * torch.arange(1.0, 5.0)).sum().backward()
+    return q.detach(), [p.grad.clone() for p in net.parameters()]
+
+
 def test_without_kernels_the_network_gives_the_same_numbers(monkeypatch) -> None:
     from dqnrobot.agent.network import QNetwork
 
     torch.manual_seed(0)
-    net = QNetwork(precision="bf16")
+    net = QNetwork().to(memory_format=CL)
     x = torch.randint(0, 256, (8, 2, 30, 50), dtype=torch.uint8)
-    q_fast = net(x)
-    q_fast.sum().backward()
-    grads_fast = [p.grad.clone() for p in net.parameters()]
-    net.zero_grad()
-    monkeypatch.setattr(fused, "ENABLED", False)
-    assert not fused.available()
-    q_plain = net(x)
-    q_plain.sum().backward()
+    q_fast, grads_fast = _network_run(net, x)
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    assert kernels.module() is None and not kernels.ok("pool_relu")
+    q_plain, grads_plain = _network_run(net, x)
     assert torch.equal(q_fast, q_plain)
-    for a, b in zip(grads_fast, (p.grad for p in net.parameters()), strict=True):
+    for a, b in zip(grads_fast, grads_plain, strict=True):
         assert torch.equal(a, b)
 
 
@@ -120,21 +126,21 @@ def test_a_failed_build_warns_once_and_falls_back(monkeypatch) -> None:
         raise RuntimeError("no compiler here")
 
     monkeypatch.setattr(ext, "load", broken)
-    monkeypatch.setattr(fused, "_module", None)
-    monkeypatch.setattr(fused, "_tried", False)
+    monkeypatch.setattr(kernels, "_module", None)
+    monkeypatch.setattr(kernels, "_tried", False)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert not fused.available()
-        assert not fused.available()  # tried once only
+        assert kernels.module() is None
+        assert kernels.module() is None  # tried once only
     assert len(caught) == 1 and "no compiler here" in str(caught[0].message)
     x = torch.randn(2, 3, 4, 4).contiguous(memory_format=CL)
-    assert torch.equal(fused.pool_relu(x), _reference_pool_relu(x))
+    assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
 
 
 def test_scale_pixels_is_the_three_operator_conversion() -> None:
     pixels = torch.randint(0, 256, (4, 2, 30, 50), dtype=torch.uint8)
     pixels[0, 0, 0, :3] = torch.tensor([0, 255, 128], dtype=torch.uint8)
-    got = fused.scale_pixels(pixels, 1.0 / 255.0)
+    got = ops.scale_pixels(pixels, 1.0 / 255.0)
     want = (pixels.to(torch.bfloat16) * (1.0 / 255.0)).contiguous(memory_format=CL)
     assert torch.equal(got, want) and got.stride() == want.stride()
     assert got[0, 0, 0, 1].item() == 1.0
@@ -148,14 +154,15 @@ def test_pips_ninja_is_found_without_an_activated_venv(monkeypatch) -> None:
 
     monkeypatch.setattr(shutil, "which", lambda name: None)  # no ninja on PATH
     monkeypatch.setenv("PATH", "/nowhere")
-    fused._ensure_ninja_on_path()
+    kernels._ensure_ninja_on_path()
     assert os.environ["PATH"].split(os.pathsep)[0] == ninja.BIN_DIR
     assert os.path.isfile(os.path.join(ninja.BIN_DIR, "ninja"))
 
 
 # ---------------------------------------------------------------------------- first layer (AMX)
 amx_only = pytest.mark.skipif(
-    not fused.amx_available(), reason="no AMX-BF16 here: first_layer takes first_conv + pool_relu"
+    not kernels.ok("first_layer_amx", "second_layer_amx", "linear_amx"),
+    reason="no AMX-BF16 here (or an AMX kernel failed its check)",
 )
 
 
@@ -163,10 +170,10 @@ def _first_layer(
     pixels: torch.Tensor, w: torch.Tensor, b: torch.Tensor, amx: bool, monkeypatch, grad_scale=0.01
 ):
     """first_layer's output and its weight and bias gradients, with or without the AMX kernels."""
-    monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+    monkeypatch.setattr(kernels, "AMX_ENABLED", amx)
     w = w.clone().requires_grad_(True)
     b = b.clone().requires_grad_(True)
-    y = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1.0 / 255.0)
+    y = ops.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1.0 / 255.0)
     grad = torch.randn(y.shape, generator=torch.Generator().manual_seed(2)) * grad_scale
     y.backward(grad.to(torch.bfloat16).contiguous(memory_format=CL))
     return y.detach(), w.grad, b.grad
@@ -181,7 +188,7 @@ def test_first_layer_in_one_amx_pass_is_the_same_bits(
     from dqnrobot.agent.network import QNetwork
 
     torch.manual_seed(batch)
-    conv1 = QNetwork(precision="bf16").features[0]
+    conv1 = QNetwork().to(memory_format=CL).features[0]
     w, b = conv1.weight.detach() * weight_scale, conv1.bias.detach() * weight_scale
     g = torch.Generator().manual_seed(batch)
     pixels = torch.randint(0, 256, (batch, 2, 30, 50), dtype=torch.uint8, generator=g)
@@ -201,10 +208,10 @@ def test_first_layer_in_one_amx_pass_follows_the_nan_rules(monkeypatch) -> None:
     b = torch.zeros(32)
     pixels = torch.randint(0, 256, (4, 2, 30, 50), dtype=torch.uint8)
     with torch.no_grad():
-        monkeypatch.setattr(fused, "AMX_ENABLED", True)
-        got = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
-        monkeypatch.setattr(fused, "AMX_ENABLED", False)
-        want = fused.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
+        monkeypatch.setattr(kernels, "AMX_ENABLED", True)
+        got = ops.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
+        monkeypatch.setattr(kernels, "AMX_ENABLED", False)
+        want = ops.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
     assert got.grad_fn is None
     nan = want.isnan()
     assert nan[:, 7].all() and torch.equal(got.isnan(), nan)  # NaN payloads may differ
@@ -217,18 +224,19 @@ def test_first_layer_of_other_shapes_is_first_conv_and_pool_relu() -> None:
     b = torch.zeros(32, dtype=torch.bfloat16)
     x = (pixels.to(torch.bfloat16) * (1 / 255)).contiguous(memory_format=CL)
     want = _reference_pool_relu(F.conv2d(x, w, b))
-    assert torch.equal(fused.first_layer(pixels, w, b, 1 / 255), want)
+    assert torch.equal(ops.first_layer(pixels, w, b, 1 / 255), want)
 
 
 def _second_conv(
-    x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, grad: torch.Tensor, amx: bool, monkeypatch
-):
-    """second_conv's output and its input, weight and bias gradients, with or without AMX."""
-    monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+    x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, grad: torch.Tensor, amx: bool
+) -> tuple[torch.Tensor, ...]:
+    """The second conv's input, weight and bias gradients: the AMX kernels', or autograd's."""
+    if amx:
+        ext = kernels.module()
+        return (ext.second_conv_input_grad(grad, w), *ext.second_conv_weight_grad(x, grad))
     x, w, b = (t.clone().requires_grad_(True) for t in (x, w, b))
-    y = fused.second_conv(x, w, b)
-    y.backward(grad)
-    return y.detach(), x.grad, w.grad, b.grad
+    F.conv2d(x, w, b).backward(grad)
+    return x.grad, w.grad, b.grad
 
 
 @amx_only
@@ -240,7 +248,7 @@ def test_second_conv_input_gradient_on_amx_is_the_same_bits(
     from dqnrobot.agent.network import QNetwork
 
     torch.manual_seed(batch)
-    conv2 = QNetwork(precision="bf16").features[3]
+    conv2 = QNetwork().to(memory_format=CL).features[3]
     w = conv2.weight.detach().to(torch.bfloat16)
     b = conv2.bias.detach().to(torch.bfloat16)
     g = torch.Generator().manual_seed(batch + 1)
@@ -251,11 +259,11 @@ def test_second_conv_input_gradient_on_amx_is_the_same_bits(
         grad = grad * (torch.rand(grad.shape, generator=g) < 0.2)
     x = x.contiguous(memory_format=CL)
     grad = grad.to(torch.bfloat16).contiguous(memory_format=CL)
-    got = _second_conv(x, w, b, grad, True, monkeypatch)
-    want = _second_conv(x, w, b, grad, False, monkeypatch)
+    got = _second_conv(x, w, b, grad, True)
+    want = _second_conv(x, w, b, grad, False)
     for a, c in zip(got, want, strict=True):
         assert a.dtype == c.dtype and torch.equal(a.view(torch.int16), c.view(torch.int16))
-    assert got[1].is_contiguous(memory_format=CL) and got[1].abs().max() > 0
+    assert got[0].is_contiguous(memory_format=CL) and got[0].abs().max() > 0
 
 
 @amx_only
@@ -263,15 +271,12 @@ def test_the_network_with_and_without_amx_gives_the_same_numbers(monkeypatch) ->
     from dqnrobot.agent.network import QNetwork
 
     torch.manual_seed(4)
-    net = QNetwork(precision="bf16")
+    net = QNetwork().to(memory_format=CL)
     x = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
     runs = []
     for amx in (True, False):
-        monkeypatch.setattr(fused, "AMX_ENABLED", amx)
-        net.zero_grad()
-        q = net(x)
-        (q * torch.arange(1.0, 5.0)).sum().backward()
-        runs.append((q.detach(), [p.grad.clone() for p in net.parameters()]))
+        monkeypatch.setattr(kernels, "AMX_ENABLED", amx)
+        runs.append(_network_run(net, x))
     (q_amx, g_amx), (q_ref, g_ref) = runs
     assert torch.equal(q_amx, q_ref)
     for a, b in zip(g_amx, g_ref, strict=True):
@@ -280,42 +285,34 @@ def test_the_network_with_and_without_amx_gives_the_same_numbers(monkeypatch) ->
 
 # ---------------------------------------------------------------------------- RMSProp
 rmsprop_only = pytest.mark.skipif(
-    not fused.rmsprop_available(), reason="the one-pass RMSProp does not match torch here"
+    not kernels.ok("rmsprop", "rmsprop_bf16_grads"),
+    reason="the one-pass RMSProp is not used here (no MKL sqrt, or it failed its check)",
 )
 
 
 @rmsprop_only
-def test_one_pass_rmsprop_is_torchs_step_bit_for_bit(monkeypatch) -> None:
+@pytest.mark.parametrize("by_hand", [True, False])
+def test_one_pass_rmsprop_is_torchs_step_bit_for_bit(monkeypatch, by_hand: bool) -> None:
     from dqnrobot.agent.learner import DQNLearner
     from dqnrobot.bench.train import _random_memory
     from dqnrobot.config import load_config
 
+    monkeypatch.setattr(cpu, "BY_HAND", by_hand)
     memory = _random_memory(400, 400)
     batches = [memory.sample(32) for _ in range(60)]
+    passed = kernels.check_results()
     runs = []
-    for exact in (True, False):  # False: optimizer.step() itself
-        monkeypatch.setattr(fused, "_rmsprop_exact", exact)
+    for one_pass in (True, False):  # False: optimizer.step() itself
+        off = {"rmsprop": "off", "rmsprop_bf16_grads": "off"}
+        monkeypatch.setattr(kernels, "_results", passed if one_pass else {**passed, **off})
         learner = DQNLearner(load_config("method-d"), seed=0)
         losses = [learner.update(b) for b in batches]
-        state = learner.optimizer.state[learner.flat.data]
-        runs.append((losses, learner.flat.data.clone(), state["square_avg"].clone(), state["step"]))
+        engine = learner.engine
+        state = engine.optimizer.state[engine.flat.data]
+        runs.append((losses, engine.flat.data.clone(), state["square_avg"].clone(), state["step"]))
     (l1, p1, s1, n1), (l2, p2, s2, n2) = runs
     assert l1 == l2 and torch.equal(p1, p2) and torch.equal(s1, s2)
     assert float(n1) == float(n2) == 60.0  # the step count a checkpoint keeps moves on too
-
-
-def test_rmsprop_step_leaves_other_optimizers_to_torch() -> None:
-    p = torch.zeros(5, requires_grad=True)
-    opt = torch.optim.RMSprop([p], lr=0.1, momentum=0.9)
-    for _ in range(2):
-        p.grad = torch.ones(5)
-        fused.rmsprop_step(opt)
-    q = torch.zeros(5, requires_grad=True)
-    ref = torch.optim.RMSprop([q], lr=0.1, momentum=0.9)
-    for _ in range(2):
-        q.grad = torch.ones(5)
-        ref.step()
-    assert torch.equal(p, q) and p.abs().min() > 0
 
 
 @amx_only
@@ -327,7 +324,7 @@ def test_second_layer_in_one_amx_pass_is_the_same_bits(
     from dqnrobot.agent.network import QNetwork
 
     torch.manual_seed(batch)
-    conv2 = QNetwork(precision="bf16").features[3]
+    conv2 = QNetwork().to(memory_format=CL).features[3]
     w = (conv2.weight.detach() * scale).to(torch.bfloat16)
     b = (conv2.bias.detach() * scale).to(torch.bfloat16)
     g = torch.Generator().manual_seed(batch + 2)
@@ -336,12 +333,12 @@ def test_second_layer_in_one_amx_pass_is_the_same_bits(
     grad = (torch.randn(batch, 32, 2, 7, generator=g) * 0.01).to(torch.bfloat16)
     runs = []
     for amx in (True, False):
-        monkeypatch.setattr(fused, "AMX_ENABLED", amx)
+        monkeypatch.setattr(kernels, "AMX_ENABLED", amx)
         xs, ws, bs = (t.clone().requires_grad_(True) for t in (x, w, b))
-        y = fused.second_layer(xs, ws, bs)
+        y = ops.second_layer(xs, ws, bs)
         y.backward(grad.contiguous(memory_format=CL))
         with torch.no_grad():
-            y_no_grad = fused.second_layer(x, w, b)
+            y_no_grad = ops.second_layer(x, w, b)
         runs.append((y.detach(), y_no_grad, xs.grad, ws.grad, bs.grad))
     for a, c in zip(*runs, strict=True):
         assert a.shape == c.shape and torch.equal(a.view(torch.int16), c.view(torch.int16))
@@ -375,14 +372,14 @@ def _same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
     + [(128, 256, 4), (5, 37, 19), (33, 7, 3)],
 )
 def test_linear_forward_on_amx_is_addmm_bit_for_bit(m: int, k: int, n: int) -> None:
-    kernels = fused.kernels()
+    ext = kernels.module()
     for seed in range(4):
         g = torch.Generator().manual_seed(seed)
         x, w = _mixed_bf16((m, k), g, sparse=seed % 2 == 1), _mixed_bf16((n, k), g)
         bias = (torch.randn(n, generator=g) * 10.0 ** torch.randint(-3, 4, (n,), generator=g)).to(
             torch.bfloat16
         )
-        assert _same_bits(kernels.linear_fwd(x, w, bias), torch.addmm(bias, x, w.t()))
+        assert _same_bits(ext.linear_fwd(x, w, bias), torch.addmm(bias, x, w.t()))
 
 
 @amx_only
@@ -391,10 +388,38 @@ def test_linear_forward_on_amx_is_addmm_bit_for_bit(m: int, k: int, n: int) -> N
     [(32, 4, 256), (32, 256, 448), (1, 256, 448), (7, 4, 256), (128, 256, 448), (33, 5, 17)],
 )
 def test_linear_gradients_on_amx_are_mm_bit_for_bit(m: int, n: int, k: int) -> None:
-    kernels = fused.kernels()
+    ext = kernels.module()
     for seed in range(4):
         g = torch.Generator().manual_seed(seed)
         grad = _mixed_bf16((m, n), g, sparse=seed % 2 == 1)
         x, w = _mixed_bf16((m, k), g), _mixed_bf16((n, k), g)
-        assert _same_bits(kernels.mm_tn(grad, x), grad.t().mm(x))  # the weight gradient
-        assert _same_bits(kernels.mm_nn(grad, w), grad.mm(w))  # the input gradient
+        assert _same_bits(ext.mm_tn(grad, x), grad.t().mm(x))  # the weight gradient
+        assert _same_bits(ext.mm_nn(grad, w), grad.mm(w))  # the input gradient
+
+
+# ---------------------------------------------------------------------------- self-checks
+def test_every_kernel_passes_its_self_check_or_says_why_not() -> None:
+    results = kernels.run_checks(warn=False)
+    assert set(results) == set(CHECKS)
+    for name, outcome in results.items():
+        assert outcome == "ok" or outcome.startswith(("no AMX", "this torch has no")), name
+
+
+def test_a_kernel_that_differs_is_named_once_and_left_out(monkeypatch) -> None:
+    monkeypatch.setitem(CHECKS, "pool_relu", lambda: "forward differ")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        results = kernels.run_checks()
+    assert results["pool_relu"] == "forward differ"
+    lines = [str(w.message) for w in caught if "pool_relu" in str(w.message)]
+    assert len(lines) == 1 and "using the operators" in lines[0]
+    monkeypatch.setattr(kernels, "_results", results)
+    assert not kernels.ok("pool_relu")
+    x = torch.randn(2, 3, 4, 4).contiguous(memory_format=CL)
+    assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
+
+
+def test_the_build_name_carries_the_torch_version() -> None:
+    import re
+
+    assert re.sub(r"\W", "_", torch.__version__) in kernels.build_name()

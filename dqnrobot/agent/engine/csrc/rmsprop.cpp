@@ -1,5 +1,5 @@
 // RMSProp's step over one flat fp32 tensor in one pass (loaded with fast_path.cpp by
-// dqnrobot/agent/fused.py; used by DQNLearner.update through fused.rmsprop_step), the bits of
+// dqnrobot/agent/engine/kernels.py; used by the CPU engine, engine/cpu.py), the bits of
 // torch.optim.RMSprop's _single_tensor_rmsprop (CPU, fp32, no momentum, not centered, no weight
 // decay):
 //   square_avg.mul_(alpha).addcmul_(grad, grad, value=1-alpha)
@@ -145,7 +145,7 @@ static void step_range(float* p, const float* g, float* sa, int64_t n, const Ste
 
 // param, grad, square_avg: fp32 contiguous CPU, same numel; param and square_avg updated in place.
 // (torch's state["step"] += 1 is left to the caller.) Their version counters are bumped as an
-// in-place ATen op would: whoever keeps something derived from the parameters (the learner's
+// in-place ATen op would: whoever keeps something derived from the parameters (the CPU engine's
 // bf16 copy, FlatParameters.bf16) sees the write.
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg,
                          double lr, double alpha, double eps) {
@@ -158,7 +158,7 @@ void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_
   square_avg.unsafeGetTensorImpl()->bump_version();
 }
 
-// The update by hand's last step (agent/fused.py: rmsprop_step_from_grads): for each parameter's
+// The update by hand's last step (engine/cpu.py: CpuEngine._step_from_grads): for each parameter's
 // bf16 gradient grads[i] (dense, in the memory order of its flat view; back to back, in parameter
 // order, they cover the flat tensor), grad = 0 + float(g), what AccumulateGrad leaves in a zeroed .grad (-0
 // becomes +0); then rmsprop_step's arithmetic; then the new parameter rounded to bf16 into

@@ -1,6 +1,6 @@
-// The fast path's hand-written CPU kernels (loaded by dqnrobot/agent/fused.py with
+// The fast path's hand-written CPU kernels (loaded by dqnrobot/agent/engine/kernels.py with
 // torch.utils.cpp_extension, compiled on first use). All give the reference's numbers bit for bit
-// (tests/test_fused.py); they only skip work and memory traffic.
+// (tests/test_kernels.py); they only skip work and memory traffic.
 //
 // 1. pool_relu_fwd / pool_relu_bwd: fused 2x2 max-pool (stride 2, floor) + ReLU on channels-last
 //    tensors. ATen's max-pool of the 32x23x43 first-conv activation, its backward (a zero fill

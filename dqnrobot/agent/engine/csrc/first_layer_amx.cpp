@@ -1,10 +1,10 @@
-// The network's first layer in one AMX pass (loaded with fast_path.cpp by dqnrobot/agent/fused.py):
+// The network's first layer in one AMX pass (loaded with fast_path.cpp by dqnrobot/agent/engine/kernels.py):
 //
 //   first_layer_fwd(pixels uint8 (B, 2, 30, 50), weight bf16 (32, 2, 8, 8), bias bf16 (32,))
 //     = pool_relu_fwd(conv2d(pixels.to(bf16) * (1/255), weight, bias)), the same bits: the pooled
 //       bf16 (B, 32, 11, 21) channels-last output and the one-byte argmax of pool_relu_fwd.
 //   first_layer_wgrad(pixels, grad_pooled bf16 (B, 32, 11, 21), argmax)
-//     = the weight and bias gradients (bf16) that pool_relu_bwd + fused._first_conv_weight_grad
+//     = the weight and bias gradients (bf16) that pool_relu_bwd + ops.first_conv_weight_grad
 //       (oneDNN's brgconv_bwd_w over the row-unfolded pixels) give, the same bits; see its comment.
 //
 // Why: the separate path writes the 2 MB (B = 32) conv activation, then reads it back to pool it;
@@ -15,7 +15,7 @@
 // Same bits as oneDNN's brg_conv_fwd:avx10_1_512_amx: the bf16 x bf16 products are exact in fp32,
 // so only the order of the fp32 sums matters. oneDNN runs K in the order (ky, kx, c), 16 K values
 // per tile op, and adds the bias to the finished sum; so does this kernel (32 K values per op, or
-// the bias first, differ in ~1e-5 of the outputs by one bf16 step: measured, tests/test_fused.py).
+// the bias first, differ in ~1e-5 of the outputs by one bf16 step: measured, tests/test_kernels.py).
 //
 // Layout: per image, Pb[y][x] = bf16(p0[y][x] / 255) | bf16(p1[y][x] / 255) << 16 (30 x 64 uint32,
 // 7.5 KB, the 2 channels interleaved). For kernel row ky, the 16 K values (kx, c) of output (y, x)

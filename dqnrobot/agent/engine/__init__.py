@@ -1,0 +1,94 @@
+"""How the learner's networks are computed: the one door between the algorithm (agent/learner.py,
+plain PyTorch maths) and the speed.
+
+An engine holds the online network's optimiser and answers four questions::
+
+    q_values(net, states)             Q(s, .) float32 (B, A) of the online or the target network
+    target_values(next_obs, ids, mem) Q-hat(s', .) of a minibatch's next states
+    step(obs, loss_fn)                one RMSProp step on loss_fn(Q(obs, .)) -> (loss, Q(obs, .))
+    optimizer_state() / load_optimizer_state(state)
+
+``choose`` picks one, once, from the config and the machine:
+
+- ``PlainEngine`` (``precision = "fp32"``, and any GPU): the module's forward, autograd and
+  ``torch.optim.RMSprop``, nothing else: the reference.
+- ``CpuEngine`` (``precision = "bf16"`` on a CPU, engine/cpu.py): bf16, channels-last, flat
+  parameters, C++/AMX kernels that check themselves against the operators (engine/kernels.py),
+  the update by hand, kept target values. The same numbers every run, fast.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+#: The values of ``config.precision``: the plain fp32 reference, or the bf16 engine.
+PRECISIONS = ("fp32", "bf16")
+
+
+class PlainEngine:
+    """The reference: ``net(states)``, ``loss.backward()`` and ``torch.optim.RMSprop``.
+
+    Args:
+        online, target: the learner's networks.
+        config: reads ``learning_rate``, ``rmsprop_alpha``, ``rmsprop_eps``.
+    """
+
+    def __init__(self, online: nn.Module, target: nn.Module, config: Any) -> None:
+        self.online, self.target = online, target
+        self.optimizer = torch.optim.RMSprop(
+            online.parameters(),
+            lr=config.learning_rate,
+            alpha=config.rmsprop_alpha,
+            eps=config.rmsprop_eps,
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": "plain", "update": "autograd", "kernels": [], "target_cache": False}
+
+    @torch.no_grad()
+    def q_values(self, net: nn.Module, states: torch.Tensor) -> torch.Tensor:
+        return net(states).float()
+
+    @torch.no_grad()
+    def target_values(
+        self, next_obs: torch.Tensor, ids: np.ndarray | None = None, memory: Any = None
+    ) -> torch.Tensor:
+        return self.target(next_obs).float()
+
+    def step(
+        self, obs: torch.Tensor, loss_fn: Callable[[torch.Tensor], torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        q_all = self.online(obs).float()
+        loss = loss_fn(q_all)
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        return loss.detach(), q_all.detach()
+
+    def optimizer_state(self) -> dict[str, Any]:
+        return self.optimizer.state_dict()
+
+    def load_optimizer_state(self, state: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(state)
+
+
+def choose(
+    config: Any,
+    online: nn.Module,
+    target: nn.Module,
+    device: torch.device,
+    target_cache: bool = True,
+) -> Any:
+    """The engine for ``config.precision`` on ``device``: ``CpuEngine`` for bf16 on a CPU,
+    ``PlainEngine`` otherwise (fp32 anywhere; on a GPU bf16 runs as fp32, which is fast enough
+    there)."""
+    if config.precision == "bf16" and device.type == "cpu":
+        from dqnrobot.agent.engine.cpu import CpuEngine
+
+        return CpuEngine(online, target, config, target_cache=target_cache)
+    return PlainEngine(online, target, config)

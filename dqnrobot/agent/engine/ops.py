@@ -1,0 +1,260 @@
+"""The CPU engine's autograd path, for CPUs where the update by hand cannot run (no AMX-BF16, a
+kernel that failed its check, ``DQNROBOT_AMX=0``): the bf16 network's layers as differentiable
+functions, each the plain PyTorch operators' bits, with a C++ kernel where one passed its check
+(``kernels.ok``):
+
+    pool_relu(x)                 relu(max_pool2d(x, 2)) in one pass, forward and backward
+    first_conv(x, w, b, pixels)  conv2d(x, w, b) whose weight gradient is taken over row-unfolded
+                                 uint8 ``pixels`` (an 8x1 convolution over 16 channels, which
+                                 oneDNN runs faster than the 8x8 one over 2 channels)
+    first_layer(pixels, w, b)    pool_relu(first_conv(pixels / 255, w, b)), in one AMX pass
+                                 where ``first_layer_amx`` passed its check
+    second_layer(x, w, b)        pool_relu(conv2d(x, w, b)), in one AMX pass and with AMX
+                                 gradients where ``second_layer_amx`` passed
+    scale_pixels(pixels)         (pixels.to(bf16) / 255).contiguous(channels_last)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from dqnrobot.agent.engine import kernels
+from dqnrobot.agent.engine.kernels import SCALE, pixel_table
+
+_CL = torch.channels_last
+
+
+# ---------------------------------------------------------------------------- pool + ReLU
+class _PoolReLU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        want_grad = bool(ctx.needs_input_grad[0])
+        y, argmax = kernels.module().pool_relu_fwd(x, want_grad)
+        if want_grad:
+            ctx.save_for_backward(argmax)
+            ctx.in_hw = (x.shape[2], x.shape[3])
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (argmax,) = ctx.saved_tensors
+        return kernels.module().pool_relu_bwd(grad, argmax, *ctx.in_hw)
+
+
+def pool_relu(x: torch.Tensor) -> torch.Tensor:
+    """``relu(max_pool2d(x, 2))`` of a ``(B, C, H, W)`` tensor, differentiable.
+
+    The kernel takes channels-last bf16 / float32 CPU tensors; anything else goes to ATen.
+    """
+    if (
+        x.device.type == "cpu"
+        and x.dtype in (torch.bfloat16, torch.float32)
+        and x.dim() == 4
+        and x.is_contiguous(memory_format=_CL)
+        and kernels.ok("pool_relu")
+    ):
+        return _PoolReLU.apply(x)
+    return torch.relu(F.max_pool2d(x, 2))
+
+
+# ---------------------------------------------------------------------------- first conv
+class _FirstConv(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any,
+        x: torch.Tensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor,
+        pixels: torch.Tensor,
+        scale: float,
+    ) -> torch.Tensor:
+        ctx.save_for_backward(pixels)
+        ctx.weight_shape, ctx.scale = tuple(weight.shape), scale
+        return F.conv2d(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        (pixels,) = ctx.saved_tensors
+        grad_weight, grad_bias = first_conv_weight_grad(grad, pixels, ctx.weight_shape, ctx.scale)
+        return None, grad_weight, grad_bias, None, None
+
+
+def first_conv_weight_grad(
+    grad: torch.Tensor, pixels: torch.Tensor, weight_shape: tuple[int, ...], scale: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias gradients of ``conv2d(pixels * scale, w, b)`` for the output gradient
+    ``grad``, taken over the row-unfolded pixels."""
+    out_ch, in_ch, kh, kw = weight_shape
+    # rows[b, c * kw + j, y, x] = pixel[b, c, y, x + j] * scale: conv(rows, w_rows) with
+    # w_rows[o, c * kw + j, i, 0] = w[o, c, i, j] is the same sum as conv(x, w).
+    rows = kernels.module().unfold_rows(pixels, pixel_table(scale), kw)
+    shape_only = torch.empty(
+        (out_ch, in_ch * kw, kh, 1), dtype=rows.dtype, memory_format=_CL
+    )  # convolution_backward reads only the weight's shape when no input gradient is asked
+    _, grad_rows, grad_bias = torch.ops.aten.convolution_backward(
+        grad.contiguous(memory_format=_CL),
+        rows,
+        shape_only,
+        [out_ch],
+        [1, 1],
+        [0, 0],
+        [1, 1],
+        False,
+        [0, 0],
+        1,
+        [False, True, True],
+    )
+    grad_weight = grad_rows.reshape(out_ch, in_ch, kw, kh).permute(0, 1, 3, 2)
+    return grad_weight.contiguous(memory_format=_CL), grad_bias
+
+
+def first_conv(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    pixels: torch.Tensor,
+    scale: float,
+) -> torch.Tensor:
+    """``conv2d(x, weight, bias)`` (stride 1, no padding) of the network's input layer.
+
+    Args:
+        x: ``(B, C, H, W)`` bf16 channels-last input, ``pixels.to(bf16) * scale``.
+        weight: ``(O, C, kh, kw)`` bf16 weights; bias ``(O,)`` bf16.
+        pixels: the uint8 ``(B, C, H, W)`` frames ``x`` was made from; with the kernels built,
+            the weight gradient is computed from them (the same sums, faster).
+        scale: the factor ``x`` was made with (1 / 255).
+    """
+    if (
+        weight.requires_grad
+        and pixels.dtype == torch.uint8
+        and x.dtype == torch.bfloat16
+        and x.device.type == "cpu"
+        and kernels.ok("first_conv")
+    ):
+        return _FirstConv.apply(x, weight, bias, pixels, scale)
+    return F.conv2d(x, weight, bias)
+
+
+# ---------------------------------------------------------------------------- first layer
+#: The first layer's geometry that the AMX kernel is written for (the paper's network).
+_AMX_INPUT = (2, 30, 50)
+_AMX_WEIGHT = (32, 2, 8, 8)
+
+
+class _FirstLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any, pixels: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
+        want_grad = bool(ctx.needs_input_grad[1] or ctx.needs_input_grad[2])
+        y, argmax = kernels.module().first_layer_fwd(pixels, weight, bias, want_grad)
+        if want_grad:
+            ctx.save_for_backward(pixels, argmax)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        pixels, argmax = ctx.saved_tensors
+        # Straight from the pooled gradient (bf16, as the bf16 output makes autograd hand it)
+        # and the argmax, in oneDNN's order of the sums: the bits of pool_relu_bwd followed by
+        # _first_conv_weight_grad (first_layer_amx.cpp).
+        grad_weight, grad_bias = kernels.module().first_layer_wgrad(pixels, grad, argmax)
+        return None, grad_weight, grad_bias
+
+
+def first_layer(
+    pixels: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, scale: float
+) -> torch.Tensor:
+    """``relu(max_pool2d(conv2d(pixels * scale, weight, bias), 2))`` of the network's input layer
+    (stride 1, no padding, bf16 channels-last out), differentiable in ``weight`` and ``bias``.
+
+    Args:
+        pixels: ``(B, C, H, W)`` uint8 frames on the CPU (or floats on the same 0..255 scale).
+        weight: ``(O, C, kh, kw)`` bf16 weights; bias ``(O,)`` bf16.
+        scale: the factor the pixels are scaled by (1 / 255).
+    """
+    if (
+        pixels.dtype == torch.uint8
+        and pixels.device.type == "cpu"
+        and tuple(pixels.shape[1:]) == _AMX_INPUT
+        and tuple(weight.shape) == _AMX_WEIGHT
+        and weight.dtype == bias.dtype == torch.bfloat16
+        and scale == SCALE
+        and kernels.ok("first_layer_amx")
+    ):
+        return _FirstLayer.apply(pixels, weight, bias)
+    x = scale_pixels(pixels, scale)
+    return pool_relu(first_conv(x, weight, bias, pixels, scale))
+
+
+# ---------------------------------------------------------------------------- second conv
+#: The second conv's geometry that the AMX kernel is written for (the paper's network).
+_AMX_SECOND_INPUT = (32, 11, 21)
+_AMX_SECOND_WEIGHT = (32, 32, 8, 8)
+
+
+def _second_conv_grads(
+    ctx: Any, grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor
+) -> tuple[Any, ...]:
+    """The second conv's input, weight and bias gradients (those asked for), AMX kernels."""
+    grad = grad.contiguous(memory_format=_CL)
+    grad_x = grad_weight = grad_bias = None
+    if ctx.needs_input_grad[0]:
+        # oneDNN's order of the sums, so the bits of its backward_data (second_conv_amx.cpp)
+        grad_x = kernels.module().second_conv_input_grad(grad, weight)
+    if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+        # the same for its backward_weights (brgconv_bwd_w)
+        grad_weight, grad_bias = kernels.module().second_conv_weight_grad(x, grad)
+    return grad_x, grad_weight, grad_bias
+
+
+class _SecondLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
+        want_grad = any(ctx.needs_input_grad)
+        y, argmax = kernels.module().second_layer_fwd(x, weight, bias, want_grad)
+        if want_grad:
+            ctx.save_for_backward(x, weight, argmax)
+            ctx.conv_hw = (x.shape[2] - weight.shape[2] + 1, x.shape[3] - weight.shape[3] + 1)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        x, weight, argmax = ctx.saved_tensors
+        # The conv output's gradient from the pooled one and the argmax, as _PoolReLU.backward
+        grad_conv = kernels.module().pool_relu_bwd(grad, argmax, *ctx.conv_hw)
+        return _second_conv_grads(ctx, grad_conv, x, weight)
+
+
+def second_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``pool_relu(conv2d(x, weight, bias))`` of the network's second layer, differentiable; on
+    CPUs with AMX-BF16 in one pass forward and with AMX gradients (oneDNN's bits), else
+    ``pool_relu(conv2d(...))``.
+
+    Args:
+        x: ``(B, 32, 11, 21)`` bf16 channels-last input (the first layer's output).
+        weight: ``(32, 32, 8, 8)`` bf16 weights; bias ``(32,)`` bf16.
+    """
+    if (
+        x.device.type == "cpu"
+        and x.dtype == weight.dtype == bias.dtype == torch.bfloat16
+        and tuple(x.shape[1:]) == _AMX_SECOND_INPUT
+        and tuple(weight.shape) == _AMX_SECOND_WEIGHT
+        and kernels.ok("second_layer_amx", "pool_relu")
+    ):
+        return _SecondLayer.apply(x, weight, bias)
+    return pool_relu(F.conv2d(x, weight, bias))
+
+
+# ---------------------------------------------------------------------------- input
+def scale_pixels(pixels: torch.Tensor, scale: float) -> torch.Tensor:
+    """``(pixels.to(bf16) * scale).contiguous(channels_last)`` of uint8 ``(B, C, H, W)`` frames,
+    in one pass where the kernels are built (the same bits either way)."""
+    if pixels.dtype == torch.uint8 and pixels.device.type == "cpu" and kernels.ok("scale_pixels"):
+        return kernels.module().scale_pixels(pixels, pixel_table(scale))
+    return (pixels.to(torch.bfloat16) * scale).contiguous(memory_format=_CL)
