@@ -18,8 +18,13 @@ from typing import Any
 from dqnrobot.errors import DqnRobotError
 
 #: Where method and protocol files live: ``./experiments`` when run from a checkout, else the
-#: ``experiments/`` folder next to the package (editable install).
-EXPERIMENTS_DIRS = (Path.cwd() / "experiments", Path(__file__).resolve().parents[1] / "experiments")
+#: package's own copy (``dqnrobot/experiments``: in a checkout a link to the top-level folder,
+#: in an installed wheel the files themselves).
+EXPERIMENTS_DIRS = (
+    Path.cwd() / "experiments",
+    Path(__file__).parent / "experiments",
+    Path(__file__).resolve().parents[1] / "experiments",  # a checkout without the link
+)
 
 
 @dataclass(frozen=True)
