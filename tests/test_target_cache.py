@@ -77,7 +77,8 @@ def test_learning_with_the_cache_is_identical_to_learning_without(
     memory, method: str, with_memory: bool
 ) -> None:
     config = load_config(method)
-    plain = DQNLearner(config, seed=0, target_cache=False)
+    plain = DQNLearner(config, seed=0)
+    plain.engine.cache = None  # every target value forwarded
     cached = DQNLearner(config, seed=0)
     assert plain.engine.cache is None and cached.engine.cache is not None
     got_plain, got_cached = [], []

@@ -56,8 +56,6 @@ class DQNLearner:
         seed: seeds the initial weights (through a forked torch RNG, so the caller's global torch
             RNG is left untouched); the same seed gives the same initial networks.
         device: overrides ``config.device`` when given (``"cpu"``, ``"cuda"``, ``"auto"``).
-        target_cache: let the engine keep Q-hat(s', .) of replayed transitions until the target
-            changes (the CPU engine does, where it changes no number; off only to compare).
 
     Attributes:
         online: the network Q that is trained and that ``act`` follows.
@@ -73,7 +71,6 @@ class DQNLearner:
         config: Config,
         seed: int,
         device: str | None = None,
-        target_cache: bool = True,
     ) -> None:
         if config.precision not in PRECISIONS:
             raise DqnRobotError(
@@ -96,7 +93,7 @@ class DQNLearner:
         # network has no dropout or batch norm, so train/eval behave the same).
         self.target.requires_grad_(False)
         self.target.eval()
-        self.engine = engine.choose(config, self.online, self.target, self.device, target_cache)
+        self.engine = engine.choose(config, self.online, self.target, self.device)
         self.updates = 0
 
     # ------------------------------------------------------------------ acting

@@ -82,7 +82,6 @@ def choose(
     online: nn.Module,
     target: nn.Module,
     device: torch.device,
-    target_cache: bool = True,
 ) -> Any:
     """The engine for ``config.precision`` on ``device``: ``CpuEngine`` for bf16 on a CPU,
     ``PlainEngine`` otherwise (fp32 anywhere; on a GPU bf16 runs as fp32, which is fast enough
@@ -90,5 +89,5 @@ def choose(
     if config.precision == "bf16" and device.type == "cpu":
         from dqnrobot.agent.engine.cpu import CpuEngine
 
-        return CpuEngine(online, target, config, target_cache=target_cache)
+        return CpuEngine(online, target, config)
     return PlainEngine(online, target, config)

@@ -172,9 +172,9 @@ class CpuEngine:
     # ------------------------------------------------------------------ inside
     def _bf16_of(self, net: nn.Module) -> Weights:
         # The target's weights stay put for a whole target period: cast them once per change
-        version = weights_version(net)
         if net is not self.target:
             return [p.to(torch.bfloat16) for p in net.parameters()]
+        version = weights_version(net)
         if version != self._target_version:
             self._target_bf16 = [p.detach().to(torch.bfloat16) for p in net.parameters()]
             self._target_version = version
