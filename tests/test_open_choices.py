@@ -163,3 +163,39 @@ def test_check_env_passes_with_every_knob_turned() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         check_env(env, skip_render_check=True)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_graves_style_rmsprop_runs_torchs_step_not_the_plain_kernel(precision: str) -> None:
+    """Momentum and centring exist only in torch's RMSprop: every step must be torch's (the
+    one-pass kernels compute the plain update only), so its momentum buffer moves each step."""
+    import torch
+
+    from dqnrobot.agent.learner import DQNLearner
+    from dqnrobot.agent.replay import Batch
+
+    config = load_config(
+        "method-b",
+        overrides=[f"precision={precision}", "rmsprop_momentum=0.9", "rmsprop_centered=true"],
+    )
+    learner = DQNLearner(config, seed=0)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (34, 30, 50), dtype=np.uint8)
+    obs = np.stack([frames[i : i + 2] for i in range(32)])
+    batch = Batch(
+        obs,
+        rng.integers(4, size=32),
+        rng.choice([-20.0, 0.0, 10.0], 32).astype(np.float32),
+        np.stack([frames[i + 1 : i + 3] for i in range(32)]),
+        np.zeros(32, np.float32),
+        np.arange(32),
+    )
+    opt = learner.engine.optimizer
+    buffers = []
+    for _ in range(4):
+        learner.update(batch)
+        state = next(iter(opt.state.values()))
+        assert {"momentum_buffer", "grad_avg"} <= set(state)
+        buffers.append(state["momentum_buffer"].clone())
+    for before, after in zip(buffers, buffers[1:], strict=False):
+        assert not torch.equal(before, after)

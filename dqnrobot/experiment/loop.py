@@ -95,11 +95,9 @@ def train_seed(
     from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
     from dqnrobot.env import restore, snapshot
     from dqnrobot.errors import DqnRobotError
-    from dqnrobot.experiment.allocator import keep_freed_memory
     from dqnrobot.world.reversal import starts_needing_reversal
     from dqnrobot.world.track import load_track
 
-    keep_freed_memory()  # ~20 % of an update was page faults (experiment/allocator.py)
     faults.guard_kernel_build()  # a kill during the kernels' build check must not hang reruns
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
@@ -149,7 +147,9 @@ def train_seed(
                 (run_dir / name).unlink(missing_ok=True)
             store.atomic_write_json(
                 run_dir / store.CONFIG_JSON,
-                store.config_record(config.to_dict(), method, seed, protocol),
+                store.config_record(
+                    config.to_dict(), method, seed, protocol, learner.engine.describe()
+                ),
             )
         else:
             # This run's checkpoint, CSVs that hold its rows: checked before anything is cut.

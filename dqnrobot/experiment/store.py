@@ -411,7 +411,13 @@ def check_unlocked(rdir: Path) -> None:
 # --- run records -------------------------------------------------------------------------------
 
 
-def config_record(config: dict[str, Any], method: str, seed: int, protocol: str | None) -> dict:
+def config_record(
+    config: dict[str, Any],
+    method: str,
+    seed: int,
+    protocol: str | None,
+    engine: dict[str, Any] | None = None,
+) -> dict:
     """The content of config.json: the resolved config with what produced it.
 
     Args:
@@ -419,6 +425,7 @@ def config_record(config: dict[str, Any], method: str, seed: int, protocol: str 
         method: the method's results-folder name.
         seed: the run's seed.
         protocol: the protocol overlay's name, or None.
+        engine: what computed the networks (``learner.engine.describe()``), if known.
     """
     from importlib.metadata import PackageNotFoundError, version
 
@@ -433,6 +440,8 @@ def config_record(config: dict[str, Any], method: str, seed: int, protocol: str 
         "protocol": protocol,
         "config": dict(config),
     }
+    if engine is not None:
+        record["engine"] = engine
     # A seal over the rest, so that a hand edit is refused (read_config_record).
     record[faults.DIGEST_KEY] = faults.config_digest(record)
     return record
