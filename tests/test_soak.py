@@ -34,6 +34,9 @@ TINY = [
     "test_max_steps=40",
     "batch_size=8",
     "train_max_steps=100",
+    # the probe's episodes sit between a test's rows and its checkpoint: without them the kills,
+    # timed from the first write, land around checkpoints (test_resume.py resumes the probe)
+    "probe_starts=false",
 ]
 KILLS = 20
 CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]

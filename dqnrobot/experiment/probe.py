@@ -16,7 +16,6 @@ import numpy as np
 
 from dqnrobot.config import Config
 from dqnrobot.experiment.envs import make_run_env
-from dqnrobot.experiment.rollout import greedy_episode
 
 
 def _probe_reset_seed(seed: int, test: int, start_index: int) -> int:
@@ -28,6 +27,10 @@ def _probe_reset_seed(seed: int, test: int, start_index: int) -> int:
 def run_probe(config: Config, learner: Any, seed: int, test: int, n_starts: int) -> list[dict]:
     """Greedy runs of ``learner``'s target network from every test start of the config's course.
 
+    The episodes run side by side, one env per start, so that each step asks the network once
+    for every episode still running (a batch; the CPU engine's Q-values of a state do not
+    depend on the rest of its batch, so each episode is the one it would be alone).
+
     Args:
         config: the run's config (course, camera, world keys, ``test_max_steps``).
         learner: the DQNLearner whose ``target`` network drives.
@@ -37,33 +40,46 @@ def run_probe(config: Config, learner: Any, seed: int, test: int, n_starts: int)
 
     Returns:
         one row per start: ``start_index, reward, steps, collided, far_share, seconds``
-        (probe.csv's columns without ``test`` and ``step``; ``seconds`` is the episode's wall
-        time, the probe's cost).
+        (probe.csv's columns without ``test`` and ``step``; ``seconds`` is the probe's wall time
+        shared out equally over its episodes: its cost, not a result).
     """
-    env = make_run_env(config, config.test_max_steps)
-    rows = []
-    try:
-        for i in range(n_starts):
-            t0 = time.monotonic()
-            ep = greedy_episode(
-                env,
-                lambda obs: learner.q_values(obs, net="target"),
-                i,
-                _probe_reset_seed(seed, test, i),
-            )
-            rows.append(
-                {
-                    "start_index": i,
-                    "reward": ep.reward,
-                    "steps": ep.steps,
-                    "collided": ep.collided,
-                    "far_share": ep.far_share,
-                    "seconds": time.monotonic() - t0,  # the probe's cost, not a result
-                }
-            )
-    finally:
+    t0 = time.monotonic()
+    envs = [make_run_env(config, config.test_max_steps) for _ in range(n_starts)]
+    obs, rows = [], []
+    for i, env in enumerate(envs):
+        o, _ = env.reset(
+            seed=_probe_reset_seed(seed, test, i), options={"start": "test", "index": i}
+        )
+        obs.append(o)
+        rows.append({"start_index": i, "reward": 0.0, "steps": 0, "collided": False, "far": 0})
+    running = list(range(n_starts))
+    while running:
+        q = learner.q_values(np.stack([obs[i] for i in running]), net="target")
+        still = []
+        for k, i in enumerate(running):
+            obs[i], reward, terminated, truncated, info = envs[i].step(int(np.argmax(q[k])))
+            row = rows[i]
+            row["reward"] += float(reward)
+            row["steps"] += 1
+            row["far"] += bool(info["far"])
+            row["collided"] = bool(info["collided"])
+            if not (terminated or truncated):
+                still.append(i)
+        running = still
+    for env in envs:
         env.close()
-    return rows
+    seconds = (time.monotonic() - t0) / max(1, n_starts)
+    return [
+        {
+            "start_index": r["start_index"],
+            "reward": r["reward"],
+            "steps": r["steps"],
+            "collided": r["collided"],
+            "far_share": r["far"] / r["steps"],
+            "seconds": seconds,
+        }
+        for r in rows
+    ]
 
 
 def probe_score(rows: list[dict], needing_reversal: tuple[int, ...]) -> float:
