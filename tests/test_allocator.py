@@ -54,6 +54,14 @@ def _faults_per_update(keep: bool) -> float:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt only")
 def test_updates_reuse_their_memory() -> None:
+    # Build (or find) the kernels first, in a process of their own: a first build inside the
+    # measured process frees enough memory to raise glibc's dynamic mmap threshold, and the
+    # defaults then fault as little as the setting (9.7 per update, a fresh clone's first test).
+    subprocess.run(
+        [sys.executable, "-c", "from dqnrobot.agent.engine import kernels; kernels.module()"],
+        check=True,
+        capture_output=True,
+    )
     kept = _faults_per_update(True)
     # glibc's defaults: 250-930 page faults per update in most runs, but its dynamic mmap
     # threshold sometimes settles early (62 once in ten runs, fourth session), so the contrast
@@ -63,6 +71,14 @@ def test_updates_reuse_their_memory() -> None:
         plain = max(plain, _faults_per_update(False))
         if plain > 100:
             break
+    assert kept < 100
+    if plain <= 100:
+        # Seen once in a fresh clone's CI rehearsal (9.7 per update in all three default runs):
+        # the setting still held (above); only the contrast could not be shown this time.
+        pytest.skip(
+            f"glibc's defaults faulted only {plain} times per update here (its dynamic "
+            "mmap threshold settled early): the contrast with the setting is not shown"
+        )
     assert kept < 100 < plain
 
 
