@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_cli_errors import RING  # a valid course, put where only the driver can read it
 
 from dqnrobot.experiment import store
 
@@ -43,29 +44,6 @@ TINY = [
 SETS = [a for s in TINY for a in ("--set", s)]
 CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
 HOST = Path(__file__).with_name("ray_cluster_host.py")
-# A valid course (tests/test_cli_errors.py), put where only the driver can read it.
-RING = """\
-name = "ring"
-arena = [3.0, 3.0]
-road_width = 0.60
-wall_height = 0.15
-line_width = 0.03
-start = [0.8, 0.4, 0.0]
-pieces = [
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-]
-
-[starts.train]
-position = [1.5, 0.4]
-headings = [0, 180]
-
-[starts.test]
-positions = [[1.5, 0.4], [2.6, 1.5]]
-headings = [0, 180]
-"""
 
 
 def _env() -> dict[str, str]:
