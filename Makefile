@@ -32,14 +32,17 @@ format: install
 METHODS := method-a method-b method-c method-d
 RUN := $(BIN)/dqnrobot
 
-# The whole paper: 4 methods x 5 seeds at the paper's protocol, Experiment 2, figures, report.
-# Resumable: run it again after an interruption; finished runs are skipped.
+# The whole paper: 4 methods x 5 seeds at the paper's protocol, Experiment 2, figures, report,
+# into results/paper/ in its published form (results/README.md). Resumable: run it again after an
+# interruption; finished runs (committed ones included) are skipped.
+PAPER := results/paper
 reproduce: install
-	$(RUN) run $(METHODS) --seeds 5 --out results
-	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results || exit 1; done
-	$(RUN) evaluate method-d --track concave --results results
-	$(RUN) plot --results results
-	$(RUN) report --results results
+	$(RUN) run $(METHODS) --seeds 5 --out $(PAPER)
+	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results $(PAPER) || exit 1; done
+	$(RUN) evaluate method-d --track concave --results $(PAPER)
+	$(RUN) publish $(PAPER)
+	$(RUN) plot --results $(PAPER)
+	$(RUN) report --results $(PAPER)
 
 # The same pipeline on experiments/quick.toml (fewer, shorter tests), into results/quick/.
 reproduce-quick: install

@@ -153,6 +153,32 @@ def report(
     typer.echo(f"wrote {write_report(results if results is not None else Path('results'))}")
 
 
+@app.command()
+@_clean_errors
+def publish(
+    results: Annotated[
+        list[Path], typer.Argument(help="Results directories or study folders to publish.")
+    ],
+    files: Annotated[
+        bool, typer.Option("--files", help="Print every file to commit, one per line.")
+    ] = False,
+) -> None:
+    """Put the finished runs under RESULTS in the committed form (final network in float16,
+    per-step logs compressed); unfinished runs are left alone."""
+    from dqnrobot.experiment.publish import publish as publish_results
+
+    for folder in results:
+        done = publish_results(folder)
+        if files:
+            for path in done.files:
+                typer.echo(str(path))
+        else:
+            typer.echo(
+                f"{folder}: {len(done.runs)} finished runs published, "
+                f"{len(done.unfinished)} unfinished left as they are"
+            )
+
+
 @app.command("study")
 @_clean_errors
 def study_cmd(

@@ -30,9 +30,10 @@ from gymnasium.wrappers import (
     TimeLimit,
 )
 
+from dqnrobot.actions import BACKWARD, NUM_ACTIONS
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, Camera, MountGeometry
-from dqnrobot.world.physics import BACKWARD, Physics, RobotSpec, wrap_angle
+from dqnrobot.world.physics import Physics, RobotSpec, wrap_angle
 from dqnrobot.world.sensors import read_sensors
 from dqnrobot.world.track import FLOOR_GRAY, Track, load_track
 
@@ -143,7 +144,7 @@ class RobotEnv(gym.Env):
         self.spec_robot = RobotSpec()
         self.physics = Physics(self.track.walls, self.spec_robot)
         self.observation_space = spaces.Box(0, 255, (IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
-        self.action_space = spaces.Discrete(4)
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
         self.steps = 0
         self.trail: list[tuple[float, float]] = []
         #: Backward actions taken by the last ``{"start": "recover"}`` reset (not experience).

@@ -13,6 +13,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 import dqnrobot  # noqa: F401  (registers the ids)
+from dqnrobot.actions import BACKWARD, FORWARD, TURN_LEFT
 from dqnrobot.env import (
     FAR_DISTANCE,
     RECOVER_TOLERANCE,
@@ -22,7 +23,6 @@ from dqnrobot.env import (
     snapshot,
 )
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.world.physics import BACKWARD, FORWARD, TURN_LEFT
 
 
 def test_check_env_raw_and_wrapped() -> None:

@@ -12,23 +12,24 @@ import pytest
 import torch
 
 from dqnrobot.agent.network import QNetwork
-from dqnrobot.analysis.results import EVAL_COLUMNS, EVAL_TRAJECTORY_COLUMNS
 from dqnrobot.analysis.video import FRAME_HEIGHT, VIDEO_START, write_video
 from dqnrobot.config import load_config
 from dqnrobot.env import make_env
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
 from dqnrobot.experiment.evaluate import (
     evaluate_method,
     load_target_network,
     run_episode,
     single_thread,
 )
+from dqnrobot.layout import EVAL_COLUMNS, EVAL_TRAJECTORY_COLUMNS
 
 CAP = 12  # test_max_steps of the fake runs: short episodes keep the test fast
 
 
 def trained_run(root: Path, method: str, seed: int, cap: int = CAP) -> Path:
-    """A run folder with config.json and a model.pt of a randomly initialised QNetwork."""
+    """A run folder with config.json and the target.pt of a randomly initialised QNetwork."""
     run = root / method / f"seed-{seed}"
     run.mkdir(parents=True)
     cfg = load_config(method).to_dict()
@@ -39,18 +40,14 @@ def trained_run(root: Path, method: str, seed: int, cap: int = CAP) -> Path:
         )
     )
     torch.manual_seed(seed)
-    online, target = QNetwork(), QNetwork()
-    torch.save(
-        {"online": online.state_dict(), "target": target.state_dict(), "best_target": None},
-        run / "model.pt",
-    )
+    store.save_target_network(run / "target.pt", QNetwork().state_dict())
     return run
 
 
 def test_evaluate_writes_one_row_per_seed_and_start(tmp_path: Path) -> None:
     for seed in (0, 3):
         trained_run(tmp_path, "method-d", seed)
-    (tmp_path / "method-d" / "seed-7").mkdir()  # no model.pt: not evaluated
+    (tmp_path / "method-d" / "seed-7").mkdir()  # no target.pt: not evaluated
     path = evaluate_method("method-d", track="concave", results=tmp_path)
     assert path == tmp_path / "method-d" / "eval-concave.csv"
     ev = pd.read_csv(path)
@@ -87,7 +84,7 @@ def test_evaluate_writes_one_row_per_seed_and_start(tmp_path: Path) -> None:
     assert (q.argmax(axis=1) == traj["action"].to_numpy()).all()
 
     # The logged Q-values are those of the stored target network on a fresh rollout.
-    net = load_target_network(tmp_path / "method-d" / "seed-3" / "model.pt")
+    net = load_target_network(tmp_path / "method-d" / "seed-3" / "target.pt")
     env = make_env("concave", "body", max_steps=CAP)
     with single_thread():
         ep = run_episode(env, net, 5)
@@ -101,7 +98,7 @@ def test_evaluate_without_runs_is_a_clean_error(tmp_path: Path) -> None:
     with pytest.raises(DqnRobotError, match="no trained runs of method-d"):
         evaluate_method("method-d", results=tmp_path)
     run = trained_run(tmp_path, "method-c", 0)
-    (run / "model.pt").write_bytes(b"not a model")
+    (run / "target.pt").write_bytes(b"not a model")
     with pytest.raises(DqnRobotError, match="cannot read"):
         evaluate_method("method-c", results=tmp_path)
 
@@ -110,7 +107,7 @@ def test_video_has_one_frame_per_state(tmp_path: Path) -> None:
     run = trained_run(tmp_path, "method-b", 1, cap=8)
     path = write_video("method-b", seed=1, track="figure8", results=tmp_path)
     assert path == run / "video-figure8.mp4"
-    net = load_target_network(run / "model.pt")
+    net = load_target_network(run / "target.pt")
     with single_thread():
         steps = run_episode(make_env("figure8", "body", max_steps=8), net, VIDEO_START).steps
     cap = cv2.VideoCapture(str(path))

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from dqnrobot import layout
 from dqnrobot.cli import app
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
@@ -155,7 +156,7 @@ def test_a_full_disk_is_one_line_naming_the_file_and_a_rerun_resumes(
     # The previous checkpoint is the one on disk, byte for byte, and no temporary file is left.
     assert (rdir / "checkpoint.pt").read_bytes() == ckpt_bytes
     assert not [p for p in rdir.iterdir() if ".tmp-" in p.name]
-    assert not store.is_done(rdir)
+    assert not layout.is_done(rdir)
     # Every row that checkpoint records is there; a CSV ends in a whole row.
     for name, length in before["csv_sizes"].items():
         data = (rdir / name).read_bytes()
@@ -196,6 +197,7 @@ def _copy(whole: Path, out: Path, seed: int = 0, done: bool = True) -> Path:
     if not done:
         (rdir / "DONE").unlink()
         (rdir / "model.pt").unlink()
+        (rdir / "target.pt").unlink()
     return rdir
 
 
@@ -250,10 +252,10 @@ def test_done_without_a_network_and_a_deleted_checkpoint_are_refused(
     tmp_path: Path, whole: Path
 ) -> None:
     rdir = _copy(whole, tmp_path / "a")
-    (rdir / "model.pt").unlink()
-    _refused(tmp_path / "a", f"{rdir / 'DONE'} says the run finished, but model.pt is missing")
-    (rdir / "model.pt").write_bytes(b"")
-    _refused(tmp_path / "a", f"{rdir / 'model.pt'} is truncated")
+    (rdir / "target.pt").unlink()
+    _refused(tmp_path / "a", f"{rdir / 'DONE'} says the run finished, but target.pt is missing")
+    (rdir / "target.pt").write_bytes(b"")
+    _refused(tmp_path / "a", f"{rdir / 'target.pt'} is truncated")
     rdir = _copy(whole, tmp_path / "b", done=False)
     (rdir / "checkpoint.pt").unlink()
     _refused(tmp_path / "b", f"{rdir / 'checkpoint.pt'} is missing although evals.csv holds")
@@ -261,7 +263,7 @@ def test_done_without_a_network_and_a_deleted_checkpoint_are_refused(
 
 def test_a_damaged_run_with_force_is_moved_aside_not_deleted(tmp_path: Path, whole: Path) -> None:
     rdir = _copy(whole, tmp_path)
-    (rdir / "model.pt").unlink()
+    (rdir / "target.pt").unlink()
     kept = _digest(rdir)
     r = CliRunner().invoke(
         app,

@@ -12,8 +12,9 @@ import pytest
 from test_report import NUM_TESTS, build_good, write_run
 
 from dqnrobot.analysis import figures
-from dqnrobot.analysis.results import find_runs, load_evals, load_trajectories
+from dqnrobot.analysis.results import load_evals, load_trajectories
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.layout import find_runs
 
 HAVE_SHEET = importlib.util.find_spec("dqnrobot.analysis.world_figures") is not None
 

@@ -11,8 +11,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from dqnrobot import layout
 from dqnrobot.cli import app
-from dqnrobot.experiment import store
 
 # 200 warm-up steps, then 2 tests 100 steps apart (with a target sync on each).
 TINY = [
@@ -60,10 +60,10 @@ def test_every_method_runs_and_writes_the_layout(
     for key, value in switches.items():
         assert record["config"][key] == value, key
 
-    assert _header(rdir / "evals.csv") == store.EVALS_COLUMNS
-    assert _header(rdir / "train.csv") == store.TRAIN_COLUMNS
-    assert _header(rdir / "trajectories.csv") == store.TRAJECTORY_COLUMNS
-    assert _header(rdir / "probe.csv") == store.PROBE_COLUMNS  # on by default
+    assert _header(rdir / "evals.csv") == layout.EVALS_COLUMNS
+    assert _header(rdir / "train.csv") == layout.TRAIN_COLUMNS
+    assert _header(rdir / "trajectories.csv") == layout.TRAJECTORY_COLUMNS
+    assert _header(rdir / "probe.csv") == layout.PROBE_COLUMNS  # on by default
     with open(rdir / "evals.csv", newline="") as f:
         evals = list(csv.DictReader(f))
     assert [int(r["test"]) for r in evals] == [1, 2]

@@ -11,12 +11,14 @@ import pandas as pd
 import pytest
 from test_report import METHODS, NUM_TESTS, build_good, write_run
 
+from dqnrobot import layout
 from dqnrobot.agent.replay import ReplayMemory
 from dqnrobot.analysis.report import evaluate_claims, write_report
-from dqnrobot.analysis.results import find_runs, load_probe, probe_scores
+from dqnrobot.analysis.results import load_probe, probe_scores
 from dqnrobot.config import load_config
 from dqnrobot.experiment import store
 from dqnrobot.experiment.loop import train_seed
+from dqnrobot.layout import find_runs
 from dqnrobot.world.physics import Physics, RobotSpec
 from dqnrobot.world.reversal import starts_needing_reversal, survives_without_reversing
 from dqnrobot.world.track import load_track
@@ -65,8 +67,8 @@ def probed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 def test_the_probe_drives_every_test_start_at_every_test(probed) -> None:
     on, off = probed
-    probe = pd.read_csv(on / store.PROBE_CSV)
-    assert list(probe.columns) == list(store.PROBE_COLUMNS)
+    probe = pd.read_csv(on / layout.PROBE_CSV)
+    assert list(probe.columns) == list(layout.PROBE_COLUMNS)
     assert len(probe) == 2 * 24
     assert probe.groupby("test")["start_index"].apply(list).tolist() == [list(range(24))] * 2
     assert (probe["steps"] >= 1).all() and (probe["steps"] <= 15).all()
@@ -75,19 +77,19 @@ def test_the_probe_drives_every_test_start_at_every_test(probed) -> None:
     assert short["collided"].all()
     # rewards are sums of per-step rewards in {-20, -10, 0, +10}
     assert (probe["reward"] % 10 == 0).all()
-    assert not (off / store.PROBE_CSV).exists()
+    assert not (off / layout.PROBE_CSV).exists()
 
 
 def test_the_probe_changes_nothing_the_training_writes(probed) -> None:
     on, off = probed
-    for name in (store.EVALS_CSV, store.TRAIN_CSV, store.TRAJECTORIES_CSV):
+    for name in (layout.EVALS_CSV, layout.TRAIN_CSV, layout.TRAJECTORIES_CSV):
         assert _rows(on / name) == _rows(off / name), name
 
 
 def test_the_paper_test_run_is_one_of_the_probes_episodes(probed) -> None:
     on, _ = probed
-    evals = pd.read_csv(on / store.EVALS_CSV)
-    probe = pd.read_csv(on / store.PROBE_CSV)
+    evals = pd.read_csv(on / layout.EVALS_CSV)
+    probe = pd.read_csv(on / layout.PROBE_CSV)
     for _, e in evals.iterrows():
         p = probe[(probe["test"] == e["test"]) & (probe["start_index"] == e["start_index"])]
         assert len(p) == 1
@@ -98,8 +100,8 @@ def test_the_paper_test_run_is_one_of_the_probes_episodes(probed) -> None:
 def test_reuse_judged_on_the_probe_uses_the_probe_mean(tmp_path: Path) -> None:
     rdir = tmp_path / "method-g" / "seed-0"
     train_seed(load_config("method-g", None, TINY), 0, rdir)
-    probe = pd.read_csv(rdir / store.PROBE_CSV)
-    evals = pd.read_csv(rdir / store.EVALS_CSV)
+    probe = pd.read_csv(rdir / layout.PROBE_CSV)
+    evals = pd.read_csv(rdir / layout.EVALS_CSV)
     assert len(evals) == 2 and len(probe) == 48
     kept = probe[~probe["start_index"].isin((9, 13, 17, 21))]
     means = kept.groupby("test")["reward"].mean().to_numpy()
@@ -114,7 +116,7 @@ def test_collisions_that_are_not_terminal_bootstrap_through_the_recovery(tmp_pat
     )
     rdir = tmp_path / "method-b" / "seed-0"
     train_seed(config, 0, rdir)
-    ckpt = store.load_checkpoint(rdir / store.CHECKPOINT_PT)
+    ckpt = store.load_checkpoint(rdir / layout.CHECKPOINT_PT)
     memory = ReplayMemory(config.replay_capacity)
     memory.load_state_dict(ckpt["memory"])
     n = len(memory)
@@ -122,7 +124,7 @@ def test_collisions_that_are_not_terminal_bootstrap_through_the_recovery(tmp_pat
     rewards, dones = np.asarray(batch.rewards), np.asarray(batch.dones)
     assert (rewards == -20).any(), "no collision in the memory: the test proves nothing"
     assert not dones.any()  # nothing is terminal, collisions included
-    train = pd.read_csv(rdir / store.TRAIN_CSV)
+    train = pd.read_csv(rdir / layout.TRAIN_CSV)
     assert train["collisions"].sum() >= 1
 
 
@@ -143,7 +145,7 @@ def _with_probe(run: Path, rewards_by_test: list[float], reversal_reward: float)
                     "seconds": 0.01,
                 }
             )
-    pd.DataFrame(rows).to_csv(run / store.PROBE_CSV, index=False)
+    pd.DataFrame(rows).to_csv(run / layout.PROBE_CSV, index=False)
 
 
 def test_the_report_rests_on_the_probe_and_prints_the_papers_measure_beside_it(

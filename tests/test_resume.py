@@ -18,6 +18,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from dqnrobot import layout
 from dqnrobot.cli import app
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
@@ -197,7 +198,7 @@ def test_an_unfinished_run_of_another_config_is_refused(
 
 
 def test_a_second_process_on_the_same_run_names_the_pid_holding_it(tmp_path: Path) -> None:
-    rdir = store.run_dir(tmp_path, "method-d", 0)
+    rdir = layout.run_dir(tmp_path, "method-d", 0)
     with store.RunLock(rdir):
         r = subprocess.run(_cli(tmp_path), env=_env(), capture_output=True, text=True, timeout=120)
         assert r.returncode == 2
@@ -212,7 +213,7 @@ def test_a_second_process_on_the_same_run_names_the_pid_holding_it(tmp_path: Pat
 
 
 def test_a_lock_held_by_a_killed_process_does_not_block(tmp_path: Path) -> None:
-    rdir = store.run_dir(tmp_path, "method-d", 0)
+    rdir = layout.run_dir(tmp_path, "method-d", 0)
     code = (
         "import sys, time; from dqnrobot.experiment.store import RunLock; "
         f"RunLock({str(rdir)!r}).acquire(); print('locked', flush=True); time.sleep(60)"

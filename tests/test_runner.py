@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from dqnrobot import layout
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
@@ -35,7 +36,7 @@ def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
 ) -> None:
     config = load_config("method-b", None, TINY)
     # Seed 2 is an unfinished run of this config whose checkpoint is broken: it must fail alone.
-    bad = store.run_dir(tmp_path, "method-b", 2)
+    bad = layout.run_dir(tmp_path, "method-b", 2)
     bad.mkdir(parents=True)
     store.atomic_write_json(
         bad / "config.json", store.config_record(config.to_dict(), "method-b", 2, None)
@@ -49,14 +50,14 @@ def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
     assert f"method-b seed 2 failed: checkpoint {bad / 'checkpoint.pt'} is corrupt" in err
     assert "method-b seed 0: done" in err and "method-b seed 1: done" in err
     for seed in (0, 1):
-        rdir = store.run_dir(tmp_path, "method-b", seed)
-        assert store.is_done(rdir)
+        rdir = layout.run_dir(tmp_path, "method-b", seed)
+        assert layout.is_done(rdir)
         assert [r["test"] for r in _evals(rdir)] == ["1", "2"]
-        assert not store.lock_path(rdir).exists()
-    assert _evals(store.run_dir(tmp_path, "method-b", 0)) != _evals(
-        store.run_dir(tmp_path, "method-b", 1)
+        assert not layout.lock_path(rdir).exists()
+    assert _evals(layout.run_dir(tmp_path, "method-b", 0)) != _evals(
+        layout.run_dir(tmp_path, "method-b", 1)
     )
-    assert not store.is_done(bad)
+    assert not layout.is_done(bad)
     assert (bad / "checkpoint.pt").read_bytes() == b"not a checkpoint"
 
     # Run again: the finished seeds are skipped with a line each, the broken one fails again.
@@ -75,7 +76,7 @@ def test_threads_are_shared_out_between_jobs(monkeypatch: pytest.MonkeyPatch) ->
 
 def test_a_progress_bar_per_run_shows_step_test_reward_and_speed(tmp_path: Path) -> None:
     config = load_config("method-b", None, TINY)
-    jobs = [_Job("method-b", s, store.run_dir(tmp_path, "method-b", s), config) for s in (0, 3)]
+    jobs = [_Job("method-b", s, layout.run_dir(tmp_path, "method-b", s), config) for s in (0, 3)]
     bars = _Bars(True, jobs)
     try:
         event = {"step": 260, "test": 1, "num_tests": 2, "last_reward": 470.0, "steps_per_s": 123.4}
@@ -106,13 +107,13 @@ def test_the_ray_backend_gives_the_same_results_as_local_processes(tmp_path: Pat
         ["method-d"], [0, 1], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False
     )
     for seed in (0, 1):
-        local, remote = (store.run_dir(tmp_path / k, "method-d", seed) for k in ("local", "ray"))
-        assert store.is_done(remote)
+        local, remote = (layout.run_dir(tmp_path / k, "method-d", seed) for k in ("local", "ray"))
+        assert layout.is_done(remote)
         assert sorted(p.name for p in remote.iterdir()) == sorted(p.name for p in local.iterdir())
         assert _evals(remote) == _evals(local)
-        assert not store.lock_path(remote).exists()
-    assert _evals(store.run_dir(tmp_path / "ray", "method-d", 0)) != _evals(
-        store.run_dir(tmp_path / "ray", "method-d", 1)
+        assert not layout.lock_path(remote).exists()
+    assert _evals(layout.run_dir(tmp_path / "ray", "method-d", 0)) != _evals(
+        layout.run_dir(tmp_path / "ray", "method-d", 1)
     )
 
 
@@ -136,4 +137,4 @@ def test_several_methods_share_one_pool_and_are_checked_before_anything_is_writt
         record = store.read_config_record(rdir)
         assert record["config"]["camera"] == ("nobody" if "method-a" in str(rdir) else "body")
         assert record["config"]["best_target_reuse"] == ("method-c" in str(rdir))
-        assert store.is_done(rdir)
+        assert layout.is_done(rdir)

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dqnrobot.actions import NUM_ACTIONS
 from dqnrobot.agent import engine
 from dqnrobot.agent.engine import PRECISIONS
 from dqnrobot.agent.network import QNetwork
@@ -30,7 +31,6 @@ from dqnrobot.agent.replay import Batch, ReplayMemory
 from dqnrobot.config import Config
 from dqnrobot.errors import DqnRobotError
 
-NUM_ACTIONS = 4
 STATE_SHAPE = (2, 30, 50)
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dqnrobot.actions import NUM_ACTIONS
 from dqnrobot.errors import DqnRobotError
 
 #: Side of the square convolution filters (§4.3: "8x8 weight filters").
@@ -56,7 +57,7 @@ class QNetwork(nn.Module):
 
     def __init__(
         self,
-        num_actions: int = 4,
+        num_actions: int = NUM_ACTIONS,
         in_frames: int = 2,
         height: int = 30,
         width: int = 50,

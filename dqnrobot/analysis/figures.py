@@ -30,11 +30,9 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.gridspec import GridSpec  # noqa: E402
 
+from dqnrobot.actions import NUM_ACTIONS, short_name  # noqa: E402
 from dqnrobot.analysis import stats  # noqa: E402
 from dqnrobot.analysis.results import (  # noqa: E402
-    ACTION_NAMES,
-    Q_COLUMNS,
-    Run,
     load_eval_trajectories,
     load_evals,
     load_probe,
@@ -43,8 +41,8 @@ from dqnrobot.analysis.results import (  # noqa: E402
     methods_of,
     probe_scores,
     require_runs,
-    track_stem,
 )
+from dqnrobot.layout import Q_COLUMNS, Run, track_stem  # noqa: E402
 
 #: The test start every method's path in fig9 / fig11 / fig12 begins from (index into the course's
 #: ``test_starts``), when the Experiment-2 rollouts exist.
@@ -589,7 +587,7 @@ def plot_q_values(results: Path, runs: list[Run]) -> list[Path]:
         ax.bar(range(4), q, color=colors)
         ax.axhline(0, color="black", lw=0.8)
         ax.set_xticks(
-            range(4), [a.replace("turn ", "") for a in ACTION_NAMES], rotation=30, fontsize=8
+            range(NUM_ACTIONS), [short_name(a) for a in range(NUM_ACTIONS)], rotation=30, fontsize=8
         )
         ax.set_ylim(qmin - pad, qmax + pad)
         ax.set_ylabel("Q(s, a)" if j == 0 else "")

@@ -19,8 +19,6 @@ import pandas as pd
 from dqnrobot.analysis import stats
 from dqnrobot.analysis.figures import ANALYSED_METHOD, FIGURE_NAMES, TEST_COURSE
 from dqnrobot.analysis.results import (
-    Q_COLUMNS,
-    Run,
     atomic_write_text,
     load_eval,
     load_eval_trajectories,
@@ -34,6 +32,7 @@ from dqnrobot.analysis.results import (
     reversal_starts,
 )
 from dqnrobot.env import REWARD_FAR
+from dqnrobot.layout import Q_COLUMNS, Run
 
 #: The reward of one step far from the wall (§4.3, from the env so there is one source);
 #: ``FAR_REWARD * test_max_steps`` is the best accumulated reward a test run can reach, the scale
@@ -495,14 +494,15 @@ def test_scores(runs: list[Run], evals: pd.DataFrame) -> tuple[pd.DataFrame, str
     return evals, "one start"
 
 
-def evaluate_claims(results: Path) -> list[Claim]:
-    """Every claim of SPEC §3 tested on the runs under ``results``.
+def evaluate_claims(results: Path, finished: bool = False) -> list[Claim]:
+    """Every claim of SPEC §3 tested on the runs under ``results`` (only the finished ones with
+    ``finished``).
 
     C1–C5 rest on the probe where every run has one, and C1–C4 then also report the paper's own
     one-start measure beside it; C6 and C7 have their own episodes (``MEASURES``).
     """
     results = Path(results)
-    runs = require_runs(results)
+    runs = require_runs(results, finished)
     evals = load_evals(runs)
     traj = load_trajectories(runs)
     scores, measure = test_scores(runs, evals)

@@ -1,50 +1,35 @@
-"""Reading the results tree (docs/ARCHITECTURE.md, "Results layout") into pandas tables.
+"""Reading the results tree (its layout: :mod:`dqnrobot.layout`) into pandas tables.
 
 Everything the figures and the report show is read through this module, so a malformed or
 missing file fails here with one clear :class:`DqnRobotError` line instead of a pandas traceback.
-
-    results/<method>/seed-<k>/{config.json, evals.csv, train.csv, trajectories.csv, probe.csv,
-                              model.pt, DONE}
-    results/<method>/eval-<track>.csv  (+ eval-<track>-trajectories.csv, written by evaluate.py)
+A published run's compressed logs (``train.csv.xz``) read like the plain files.
 """
 
 from __future__ import annotations
 
-import json
-import re
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import pandas as pd
 
 from dqnrobot.errors import DqnRobotError
-
-# The layout's column names have one owner, the store that writes them.
-from dqnrobot.experiment.store import (
-    EVALS_COLUMNS,
-    PROBE_COLUMNS,
-    TRAIN_COLUMNS,
-    TRAJECTORY_COLUMNS,
-)
 from dqnrobot.experiment.store import atomic_write_text as _store_write_text
-
-EVAL_COLUMNS = (
-    "seed",
-    "start_index",
-    "reward",
-    "steps",
-    "collided",
-    "far_share",
-    "left_turns",
-    "right_turns",
+from dqnrobot.layout import (
+    EVAL_COLUMNS,
+    EVAL_TRAJECTORY_COLUMNS,
+    EVALS_COLUMNS,
+    EVALS_CSV,
+    PROBE_COLUMNS,
+    PROBE_CSV,
+    Q_COLUMNS,
+    TRAIN_COLUMNS,
+    TRAIN_CSV,
+    TRAJECTORIES_CSV,
+    TRAJECTORY_COLUMNS,
+    Run,
+    eval_paths,
+    find_runs,
+    stored,
 )
-#: Per-step rows of an Experiment-2 rollout: the trajectories.csv columns, with ``seed`` first
-#: (the ``test`` column holds -1: these steps belong to no test run of the training).
-EVAL_TRAJECTORY_COLUMNS = ("seed", *TRAJECTORY_COLUMNS)
-Q_COLUMNS = ("q0", "q1", "q2", "q3")
-#: Action names in the order of the Q outputs (ARCHITECTURE.md, Discrete(4)).
-ACTION_NAMES = ("forward", "turn right", "turn left", "backward")
 
 #: How the paper names the methods (§6.1.1); e and f are this project's additions.
 METHOD_LABELS = {
@@ -56,88 +41,15 @@ METHOD_LABELS = {
     "method-f": "(f) (d), Profit Sharing only early",
 }
 
-_SEED_DIR = re.compile(r"^seed-(\d+)$")
-
 
 def method_label(method: str) -> str:
     """The display name of a method folder: the paper's wording for a–f, else the folder name."""
     return METHOD_LABELS.get(method, method)
 
 
-def track_stem(track: str) -> str:
-    """The name a course takes in file names: ``concave`` or the stem of a course file path."""
-    return Path(track).stem
-
-
-@dataclass(frozen=True)
-class Run:
-    """One training run found on disk.
-
-    Attributes:
-        method: the method folder name (``method-d``).
-        seed: the seed number ``k`` of ``seed-<k>``.
-        path: the run folder.
-        meta: the parsed ``config.json`` (``method``, ``seed``, ``version``, ``protocol``,
-            ``config``).
-    """
-
-    method: str
-    seed: int
-    path: Path
-    meta: dict[str, Any] = field(repr=False)
-
-    @property
-    def config(self) -> dict[str, Any]:
-        """Every Config key of the run (the ``config`` object of config.json)."""
-        return self.meta.get("config", {})
-
-    @property
-    def done(self) -> bool:
-        """True when the run finished (its DONE marker exists)."""
-        return (self.path / "DONE").is_file()
-
-    def file(self, name: str) -> Path:
-        """Path of one of the run's files, e.g. ``run.file("evals.csv")``."""
-        return self.path / name
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DqnRobotError(f"malformed JSON in {path}: {e.msg} (line {e.lineno})") from None
-    except OSError as e:
-        raise DqnRobotError(f"cannot read {path}: {e.strerror}") from None
-    if not isinstance(data, dict):
-        raise DqnRobotError(f"{path} must hold a JSON object")
-    return data
-
-
-def find_runs(results: Path) -> list[Run]:
-    """Every ``<method>/seed-<k>/`` folder under ``results`` that has a config.json, sorted.
-
-    Args:
-        results: the results directory.
-
-    Raises:
-        DqnRobotError: when ``results`` is not a directory.
-    """
-    results = Path(results)
-    if not results.is_dir():
-        raise DqnRobotError(f"results directory not found: {results}")
-    runs = []
-    for method_dir in sorted(p for p in results.iterdir() if p.is_dir()):
-        for seed_dir in method_dir.iterdir():
-            m = _SEED_DIR.match(seed_dir.name)
-            if m and (seed_dir / "config.json").is_file():
-                meta = _read_json(seed_dir / "config.json")
-                runs.append(Run(method_dir.name, int(m.group(1)), seed_dir, meta))
-    return sorted(runs, key=lambda r: (r.method, r.seed))
-
-
-def require_runs(results: Path) -> list[Run]:
+def require_runs(results: Path, finished: bool = False) -> list[Run]:
     """Like :func:`find_runs`, but an empty tree is a user-facing error."""
-    runs = find_runs(results)
+    runs = find_runs(results, finished)
     if not runs:
         raise DqnRobotError(
             f"no runs under {results} (expected {results}/<method>/seed-<k>/config.json); "
@@ -211,7 +123,7 @@ def load_evals(runs: list[Run]) -> pd.DataFrame:
     ``test_number`` is the rank of ``test`` within a run, so the analysis does not depend on
     whether the loop counts tests from 0 or 1; the paper's Fig. 8 counts from 1.
     """
-    df = _load_per_run(runs, "evals.csv", EVALS_COLUMNS)
+    df = _load_per_run(runs, EVALS_CSV, EVALS_COLUMNS)
     if len(df):
         df = df.sort_values(["method", "seed", "test"], kind="stable").reset_index(drop=True)
         df["test_number"] = df.groupby(["method", "seed"])["test"].rank(method="dense").astype(int)
@@ -222,12 +134,12 @@ def load_evals(runs: list[Run]) -> pd.DataFrame:
 
 def load_train(runs: list[Run]) -> pd.DataFrame:
     """All train.csv rows with ``method`` and ``seed`` columns."""
-    return _load_per_run(runs, "train.csv", TRAIN_COLUMNS)
+    return _load_per_run(runs, TRAIN_CSV, TRAIN_COLUMNS)
 
 
 def load_trajectories(runs: list[Run]) -> pd.DataFrame:
     """All trajectories.csv rows with ``method``, ``seed`` and ``v`` = max_a Q(s, a)."""
-    df = _load_per_run(runs, "trajectories.csv", TRAJECTORY_COLUMNS)
+    df = _load_per_run(runs, TRAJECTORIES_CSV, TRAJECTORY_COLUMNS)
     df["v"] = df[list(Q_COLUMNS)].max(axis=1) if len(df) else pd.Series(dtype=float)
     return df
 
@@ -246,7 +158,7 @@ def reversal_starts(track: str) -> tuple[int, ...]:
 
 def has_probe(runs: list[Run]) -> bool:
     """True when every run in ``runs`` (at least one) wrote a probe.csv."""
-    return bool(runs) and all(r.file("probe.csv").is_file() for r in runs)
+    return bool(runs) and all(r.file(PROBE_CSV).is_file() for r in runs)
 
 
 def load_probe(runs: list[Run]) -> pd.DataFrame:
@@ -254,7 +166,7 @@ def load_probe(runs: list[Run]) -> pd.DataFrame:
     and ``needs_reversal`` (the start is one that only reversing survives on the run's course)."""
     frames = []
     for run in runs:
-        path = run.file("probe.csv")
+        path = run.file(PROBE_CSV)
         if not path.is_file():
             continue
         df = read_csv(path, PROBE_COLUMNS)
@@ -296,32 +208,20 @@ def probe_scores(probe: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index()
 
 
-def eval_paths(results: Path, method: str, track: str) -> tuple[Path, Path]:
-    """``(eval-<track>.csv, eval-<track>-trajectories.csv)`` of one method."""
-    stem = track_stem(track)
-    d = Path(results) / method
-    return d / f"eval-{stem}.csv", d / f"eval-{stem}-trajectories.csv"
-
-
 def load_eval(results: Path, method: str, track: str) -> pd.DataFrame | None:
     """The Experiment-2 summary of one method on one course, or None when it was not run."""
-    path, _ = eval_paths(results, method, track)
+    path = stored(eval_paths(results, method, track)[0])
     return read_csv(path, EVAL_COLUMNS) if path.is_file() else None
 
 
 def load_eval_trajectories(results: Path, method: str, track: str) -> pd.DataFrame | None:
     """The Experiment-2 per-step rows (with ``v``) of one method on one course, or None."""
-    _, path = eval_paths(results, method, track)
+    path = stored(eval_paths(results, method, track)[1])
     if not path.is_file():
         return None
     df = read_csv(path, EVAL_TRAJECTORY_COLUMNS)
     df["v"] = df[list(Q_COLUMNS)].max(axis=1)
     return df
-
-
-def atomic_write_csv(df: pd.DataFrame, path: Path) -> Path:
-    """Write ``df`` to ``path`` so that a reader never sees half a file (temp file + os.replace)."""
-    return atomic_write_text(df.to_csv(index=False), path)
 
 
 def atomic_write_text(text: str, path: Path) -> Path:

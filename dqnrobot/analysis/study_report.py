@@ -32,13 +32,13 @@ from dqnrobot.analysis.report import (  # noqa: E402
 )
 from dqnrobot.analysis.results import (  # noqa: E402
     atomic_write_text,
-    find_runs,
     load_evals,
     method_label,
     methods_of,
 )
 from dqnrobot.errors import DqnRobotError  # noqa: E402
 from dqnrobot.experiment.study import Cell, Study  # noqa: E402
+from dqnrobot.layout import find_runs  # noqa: E402
 
 NOT_TESTED = "not tested"
 _VERDICT_COLOURS = {
@@ -53,18 +53,18 @@ CLAIM_KEYS = ("C1", "C2", "C3", "C4", "C5", "C6", "C7")
 def _cell_claims(study_out: Path, cell: Cell) -> dict[str, Claim | None]:
     """Each claim in one cell, or None where the cell lacks a method the claim compares."""
     cell_dir = study_out / cell.name
-    runs = find_runs(cell_dir) if cell_dir.is_dir() else []
+    runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
     if not runs:
         return dict.fromkeys(CLAIM_KEYS)
     present = {r.method for r in runs}
-    claims = {c.key: c for c in evaluate_claims(cell_dir)}
+    claims = {c.key: c for c in evaluate_claims(cell_dir, finished=True)}
     return {k: claims[k] if set(_needs(k)) <= present else None for k in CLAIM_KEYS}
 
 
 def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, str]]:
     """{method: (seeds x tests score matrix, measure)} of one cell."""
     cell_dir = study_out / cell.name
-    runs = find_runs(cell_dir) if cell_dir.is_dir() else []
+    runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
     if not runs:
         return {}
     scores, measure = test_scores(runs, load_evals(runs))
@@ -83,7 +83,8 @@ def render_study(study: Study, study_out: Path) -> str:
         f"# Study `{study.name}`",
         "",
         f"Written by `dqnrobot report --study {study.path.name}` from `{study_out}`. "
-        "Every number is computed from the results files of the cells.",
+        "Every number is computed from the results files of the cells' finished runs "
+        "(a run still training is counted below, not used).",
         "",
     ]
     if study.description:
@@ -116,7 +117,8 @@ def render_study(study: Study, study_out: Path) -> str:
         "## Claims x cells",
         "",
         "Each entry: verdict, estimate [95 % CI], seeds, by the rules of `dqnrobot report` "
-        "(REPORT.md of each cell prints them); the measure is the probe's where the runs have one.",
+        "(`dqnrobot report --results <cell folder>` prints their details); the measure is the "
+        "probe's where the runs have one.",
         "",
         "| claim | " + " | ".join(f"`{c.name}`" for c in study.cells) + " |",
         "|---|" + "---|" * len(study.cells),
@@ -135,7 +137,7 @@ def render_study(study: Study, study_out: Path) -> str:
         lines.append(f"| {key} | " + " | ".join(row) + " |")
     lines += [
         "",
-        "—: the cell did not train every method the claim compares.",
+        "—: the cell has no finished runs of every method the claim compares.",
         "",
         "## Scores per cell and method",
         "",
@@ -199,7 +201,7 @@ def plot_study(study: Study, study_out: Path) -> list[Path]:
     axes = fig.subplots(len(cells), len(methods), squeeze=False, sharex=True, sharey=True)
     for i, cell in enumerate(cells):
         cell_dir = study_out / cell.name
-        runs = find_runs(cell_dir) if cell_dir.is_dir() else []
+        runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
         evals = load_evals(runs)
         scores, measure = test_scores(runs, evals) if runs else (evals, "")
         for j, m in enumerate(methods):
@@ -249,9 +251,13 @@ def write_study_report(study: Study, study_out: Path) -> Path:
         DqnRobotError: when no cell has a run yet.
     """
     study_out = Path(study_out)
-    if not any(find_runs(study_out / c.name) for c in study.cells if (study_out / c.name).is_dir()):
+    if not any(
+        find_runs(study_out / c.name, finished=True)
+        for c in study.cells
+        if (study_out / c.name).is_dir()
+    ):
         raise DqnRobotError(
-            f"no runs of study {study.name} under {study_out}; train first with "
+            f"no finished runs of study {study.name} under {study_out}; train first with "
             f"`dqnrobot study {study.path}`"
         )
     plot_study(study, study_out)

@@ -14,8 +14,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dqnrobot.analysis.results import ACTION_NAMES, find_runs
+from dqnrobot.actions import short_name
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.layout import TARGET_PT, find_runs, track_stem
 
 #: The test start pose the video's episode begins from (the same as fig9's FIXED_START).
 VIDEO_START = 0
@@ -51,7 +52,7 @@ def _q_panel(q: np.ndarray, width: int, height: int, qrange: float) -> np.ndarra
             _BEST if a == best else _BAR,
             -1,
         )
-        label = ACTION_NAMES[a].replace("turn ", "")
+        label = short_name(a)
         cv2.putText(
             img,
             label,
@@ -133,20 +134,19 @@ def write_video(
         The path of the MP4.
 
     Raises:
-        DqnRobotError: when the run has no model.pt or the video cannot be written.
+        DqnRobotError: when the run has no target.pt or the video cannot be written.
     """
-    from dqnrobot.analysis.results import track_stem
     from dqnrobot.experiment.envs import make_run_env
     from dqnrobot.experiment.evaluate import load_target_network, run_episode, single_thread
 
     results = Path(results)
     run = next((r for r in find_runs(results) if r.method == method and r.seed == seed), None)
-    if run is None or not run.file("model.pt").is_file():
+    if run is None or not run.file(TARGET_PT).is_file():
         raise DqnRobotError(
-            f"no trained run {results / method / f'seed-{seed}'}/model.pt; "
+            f"no trained run {results / method / f'seed-{seed}'}/{TARGET_PT}; "
             f"train first with `dqnrobot run {method} --seed {seed}`"
         )
-    net = load_target_network(run.file("model.pt"))
+    net = load_target_network(run.file(TARGET_PT))
     cap = int(run.config.get("test_max_steps", 300))
     env = make_run_env(run.config, cap, track=track, render_mode="rgb_array")
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]] = []

@@ -24,41 +24,34 @@ import numpy as np
 import pandas as pd
 import torch
 
-from dqnrobot.analysis.results import (
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
+from dqnrobot.experiment.rollout import Episode, StepHook, greedy_episode
+from dqnrobot.layout import (
     EVAL_COLUMNS,
+    EVAL_TEST,
     EVAL_TRAJECTORY_COLUMNS,
+    TARGET_PT,
     Run,
-    atomic_write_csv,
+    compressed,
     eval_paths,
     find_runs,
 )
-from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.rollout import Episode, StepHook, greedy_episode
-
-#: The rows of eval-<track>-trajectories.csv belong to no test run of the training.
-EVAL_TEST = -1
 
 
-def load_target_network(model_path: Path) -> torch.nn.Module:
-    """The final target network stored in a run's model.pt, in eval mode on the CPU.
+def load_target_network(path: Path) -> torch.nn.Module:
+    """A run's final target network (its ``target.pt``), in eval mode on the CPU, float32.
 
     Raises:
-        DqnRobotError: when model.pt is unreadable or holds no matching ``target`` state dict.
+        DqnRobotError: when the file is unreadable or its weights do not fit :class:`QNetwork`.
     """
     from dqnrobot.agent.network import QNetwork
 
-    try:
-        state = torch.load(model_path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises several types for a truncated or foreign file
-        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise DqnRobotError(f"cannot read {model_path}: {reason}") from None
-    if not isinstance(state, dict) or not isinstance(state.get("target"), dict):
-        raise DqnRobotError(f"{model_path} holds no 'target' network state")
     net = QNetwork()
     try:
-        net.load_state_dict(state["target"])
+        net.load_state_dict(store.load_target_network_state(path))
     except RuntimeError as e:
-        raise DqnRobotError(f"{model_path}: target network does not fit QNetwork ({e})") from None
+        raise DqnRobotError(f"{path}: the network does not fit QNetwork ({e})") from None
     return net.eval()
 
 
@@ -99,16 +92,17 @@ def run_episode(
 
 
 def trained_runs(results: Path, method: str) -> list[Run]:
-    """The runs of ``method`` under ``results`` that have a model.pt.
+    """The runs of ``method`` under ``results`` that have a final network (target.pt).
 
     Raises:
         DqnRobotError: when there is none.
     """
-    runs = [r for r in find_runs(results) if r.method == method and r.file("model.pt").is_file()]
+    runs = [r for r in find_runs(results) if r.method == method and r.file(TARGET_PT).is_file()]
     if not runs:
         raise DqnRobotError(
             f"no trained runs of {method} under {results} (expected "
-            f"{Path(results) / method}/seed-<k>/model.pt); train first with `dqnrobot run {method}`"
+            f"{Path(results) / method}/seed-<k>/{TARGET_PT}); "
+            f"train first with `dqnrobot run {method}`"
         )
     return runs
 
@@ -126,7 +120,7 @@ def evaluate_method(method: str, track: str = "concave", results: Path = Path("r
         ``eval-<track>-trajectories.csv``).
 
     Raises:
-        DqnRobotError: no trained runs, an unknown course, or an unreadable model.pt.
+        DqnRobotError: no trained runs, an unknown course, or an unreadable target.pt.
     """
     from dqnrobot.world.track import load_track
 
@@ -141,8 +135,17 @@ def evaluate_method(method: str, track: str = "concave", results: Path = Path("r
             steps += steps_run
     summary_path, traj_path = eval_paths(results, method, track)
     # The trajectories first: a reader that sees the new summary also finds its steps.
-    atomic_write_csv(pd.DataFrame(steps, columns=list(EVAL_TRAJECTORY_COLUMNS)), traj_path)
-    return atomic_write_csv(pd.DataFrame(summary, columns=list(EVAL_COLUMNS)), summary_path)
+    _write_csv(pd.DataFrame(steps, columns=list(EVAL_TRAJECTORY_COLUMNS)), traj_path)
+    return _write_csv(pd.DataFrame(summary, columns=list(EVAL_COLUMNS)), summary_path)
+
+
+def _write_csv(df: pd.DataFrame, path: Path) -> Path:
+    """Write ``df`` atomically; a published (compressed) twin of the old file goes, so that
+    readers (:func:`dqnrobot.layout.stored`) find the new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    store.atomic_write_text(path, df.to_csv(index=False))
+    compressed(path).unlink(missing_ok=True)
+    return path
 
 
 def _evaluate_run(
@@ -151,7 +154,7 @@ def _evaluate_run(
     """(summary rows, per-step rows) of one seed from every one of ``n_starts`` test starts."""
     from dqnrobot.experiment.envs import make_run_env
 
-    net = load_target_network(run.file("model.pt"))
+    net = load_target_network(run.file(TARGET_PT))
     cap = int(run.config.get("test_max_steps", 300))
     # The run's own camera and world keys, on the evaluation's course.
     env = make_run_env(run.config, cap, track=track)

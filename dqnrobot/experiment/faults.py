@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
 
 _FULL = (errno.ENOSPC, errno.EDQUOT)
@@ -136,18 +137,17 @@ def check_finished(rdir: Path, num_tests: int) -> None:
     Raises:
         DqnRobotError: naming the file that is missing, truncated or not what it should be.
     """
-    from dqnrobot.experiment import store
 
     rdir = Path(rdir)
-    model = rdir / store.MODEL_PT
+    model = rdir / layout.TARGET_PT
     if not model.is_file():
-        raise _damaged(rdir / store.DONE, f"says the run finished, but {model.name} is missing")
+        raise _damaged(rdir / layout.DONE, f"says the run finished, but {model.name} is missing")
     if not zipfile.is_zipfile(model):
         raise _damaged(model, "is truncated or not a saved network")
-    evals = rdir / store.EVALS_CSV
+    evals = rdir / layout.EVALS_CSV
     if not evals.is_file():
-        raise _damaged(rdir / store.DONE, f"says the run finished, but {evals.name} is missing")
-    rows = _csv_rows(evals, store.EVALS_COLUMNS, evals.read_bytes())
+        raise _damaged(rdir / layout.DONE, f"says the run finished, but {evals.name} is missing")
+    rows = _csv_rows(evals, layout.EVALS_COLUMNS, evals.read_bytes())
     if rows != num_tests:
         raise _damaged(evals, f"holds {max(rows, 0)} of the run's {num_tests} test rows")
 
@@ -167,10 +167,9 @@ def check_resume(
     Raises:
         DqnRobotError: naming the checkpoint or the CSV file.
     """
-    from dqnrobot.experiment import store
 
     rdir = Path(rdir)
-    ckpt_path = rdir / store.CHECKPOINT_PT
+    ckpt_path = rdir / layout.CHECKPOINT_PT
     theirs = ckpt.get("run")
     if theirs is not None and dict(theirs) != dict(identity):
         if (theirs.get("method"), theirs.get("seed")) != (identity["method"], identity["seed"]):
@@ -191,10 +190,10 @@ def check_resume(
                 f"is shorter ({max(size, 0)} bytes) than its checkpoint recorded ({length} "
                 f"bytes), so the run cannot be resumed exactly",
             )
-    evals = rdir / store.EVALS_CSV
+    evals = rdir / layout.EVALS_CSV
     with open(evals, "rb") as f:
-        head = f.read(ckpt["csv_sizes"][store.EVALS_CSV])
-    rows = _csv_rows(evals, store.EVALS_COLUMNS, head)
+        head = f.read(ckpt["csv_sizes"][layout.EVALS_CSV])
+    rows = _csv_rows(evals, layout.EVALS_COLUMNS, head)
     if rows != tests:
         raise _damaged(
             evals, f"holds {max(rows, 0)} test rows where its checkpoint recorded {tests}"
@@ -204,12 +203,11 @@ def check_resume(
 def check_fresh(rdir: Path) -> None:
     """Before a run without a checkpoint starts afresh (and drops the rows a killed first attempt
     left): more than one test row means a checkpoint was there and has gone."""
-    from dqnrobot.experiment import store
 
-    evals = Path(rdir) / store.EVALS_CSV
+    evals = Path(rdir) / layout.EVALS_CSV
     if evals.is_file() and evals.read_bytes().count(b"\n") > 2:
         raise _damaged(
-            Path(rdir) / store.CHECKPOINT_PT,
+            Path(rdir) / layout.CHECKPOINT_PT,
             f"is missing although {evals.name} holds several tests (it was deleted?)",
         )
 

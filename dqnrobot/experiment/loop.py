@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dqnrobot import layout
 from dqnrobot.config import Config
 from dqnrobot.experiment import faults, store
 from dqnrobot.experiment.envs import make_run_env
@@ -107,7 +108,7 @@ def train_seed(
         why = store.config_mismatch(run_dir, config.to_dict(), seed)
         if why:
             raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
-        if store.is_done(run_dir):
+        if layout.is_done(run_dir):
             return run_dir
         # --- seeding and the pieces of the algorithm (built before any file is touched) ----------
         random.seed(seed)
@@ -128,13 +129,13 @@ def train_seed(
         n_test_starts = len(track.test_starts)  # 3 positions x 8 directions
         # method-g judges reuse on the probe's mean over the starts that can be survived forward
         needing_reversal = starts_needing_reversal(track) if config.reuse_measure == "probe" else ()
-        logs = [store.EVALS_CSV, store.TRAIN_CSV, store.TRAJECTORIES_CSV]
+        logs = [layout.EVALS_CSV, layout.TRAIN_CSV, layout.TRAJECTORIES_CSV]
         if config.probe_starts:
-            logs.append(store.PROBE_CSV)
+            logs.append(layout.PROBE_CSV)
 
         # --- the run folder: fresh, or cut back to the last checkpoint ---------------------------
         run_dir.mkdir(parents=True, exist_ok=True)
-        ckpt_path = run_dir / store.CHECKPOINT_PT
+        ckpt_path = run_dir / layout.CHECKPOINT_PT
         ckpt = store.load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
         # The config the run was made with: its config.json, which config_mismatch has matched
         # with this one (a key added since the run began is absent there, at its default here).
@@ -146,7 +147,7 @@ def train_seed(
             for name in logs:
                 (run_dir / name).unlink(missing_ok=True)
             store.atomic_write_json(
-                run_dir / store.CONFIG_JSON,
+                run_dir / layout.CONFIG_JSON,
                 store.config_record(
                     config.to_dict(), method, seed, protocol, learner.engine.describe()
                 ),
@@ -158,11 +159,11 @@ def train_seed(
             for name, length in ckpt["csv_sizes"].items():
                 store.truncate_to(run_dir / name, length)
 
-        evals = store.CsvLog(run_dir / store.EVALS_CSV, store.EVALS_COLUMNS)
-        train_log = store.CsvLog(run_dir / store.TRAIN_CSV, store.TRAIN_COLUMNS)
-        traj_log = store.CsvLog(run_dir / store.TRAJECTORIES_CSV, store.TRAJECTORY_COLUMNS)
+        evals = store.CsvLog(run_dir / layout.EVALS_CSV, layout.EVALS_COLUMNS)
+        train_log = store.CsvLog(run_dir / layout.TRAIN_CSV, layout.TRAIN_COLUMNS)
+        traj_log = store.CsvLog(run_dir / layout.TRAJECTORIES_CSV, layout.TRAJECTORY_COLUMNS)
         probe_log = (
-            store.CsvLog(run_dir / store.PROBE_CSV, store.PROBE_COLUMNS)
+            store.CsvLog(run_dir / layout.PROBE_CSV, layout.PROBE_COLUMNS)
             if config.probe_starts
             else None
         )
@@ -345,10 +346,10 @@ def train_seed(
                             "test": test_rng.bit_generator.state,
                         },
                         "csv_sizes": {
-                            store.EVALS_CSV: evals.size(),
-                            store.TRAIN_CSV: train_log.size(),
-                            store.TRAJECTORIES_CSV: traj_log.size(),
-                            **({store.PROBE_CSV: probe_log.size()} if probe_log else {}),
+                            layout.EVALS_CSV: evals.size(),
+                            layout.TRAIN_CSV: train_log.size(),
+                            layout.TRAJECTORIES_CSV: traj_log.size(),
+                            **({layout.PROBE_CSV: probe_log.size()} if probe_log else {}),
                         },
                     },
                 )
@@ -361,15 +362,18 @@ def train_seed(
                 log.close()
         env.close()
         best = reuse.best_state if reuse is not None else None
+        # Every network in float32, for this machine (model.pt is never published) ...
         store.atomic_torch_save(
-            run_dir / store.MODEL_PT,
+            run_dir / layout.MODEL_PT,
             {
                 "online": learner.online.state_dict(),
                 "target": learner.target.state_dict(),
                 "best_target": best,
             },
         )
-        store.atomic_write_text(run_dir / store.DONE, f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        # ... and the run's result, the final target network, in its published form.
+        store.save_target_network(run_dir / layout.TARGET_PT, learner.target.state_dict())
+        store.atomic_write_text(run_dir / layout.DONE, f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
         report("done")
         return run_dir
     finally:

@@ -9,8 +9,7 @@ from typing import Any
 
 import numpy as np
 
-#: Actions counted as turns (ARCHITECTURE.md: 1 turn right, 2 turn left).
-TURN_RIGHT, TURN_LEFT = 1, 2
+from dqnrobot.actions import TURN_LEFT, TURN_RIGHT
 
 #: Called once per state of an episode with ``(obs, q, info, env)``: the video hooks in here.
 StepHook = Callable[[np.ndarray, np.ndarray, dict[str, Any], Any], None]

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dqnrobot import layout
 from dqnrobot.config import Config, load_config, method_name
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import faults, store
@@ -191,7 +192,7 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[_Job],
     config, name = plan.config, plan.name
     label = f"{plan.cell}/{name}" if plan.cell else name
     for seed in seeds:
-        rdir = store.run_dir(plan.out, name, seed)
+        rdir = layout.run_dir(plan.out, name, seed)
         store.check_unlocked(rdir)
         if rdir.exists() and force:
             aside.append(rdir)
@@ -201,10 +202,10 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[_Job],
             why = store.config_mismatch(rdir, config.to_dict(), seed)
             if why:
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
-            if store.is_done(rdir):
+            if layout.is_done(rdir):
                 faults.check_finished(rdir, config.num_tests)  # DONE over a damaged run
                 _say(
-                    f"{label} seed {seed}: finished ({rdir / store.DONE} exists), skipped; "
+                    f"{label} seed {seed}: finished ({rdir / layout.DONE} exists), skipped; "
                     f"--force trains it afresh"
                 )
                 continue
@@ -443,15 +444,15 @@ def _run_processes(
 #: Files a task sends back after each test; checkpoint.pt last, so a driver killed while writing
 #: them leaves CSVs at least as long as the checkpoint records (the resume cuts them back).
 _SYNC_ORDER = (
-    store.CONFIG_JSON,
-    store.EVALS_CSV,
-    store.TRAIN_CSV,
-    store.TRAJECTORIES_CSV,
-    store.PROBE_CSV,
-    store.CHECKPOINT_PT,
+    layout.CONFIG_JSON,
+    layout.EVALS_CSV,
+    layout.TRAIN_CSV,
+    layout.TRAJECTORIES_CSV,
+    layout.PROBE_CSV,
+    layout.CHECKPOINT_PT,
 )
 #: ... and at the end; DONE last of all.
-_FINAL_ORDER = (*_SYNC_ORDER, store.MODEL_PT, store.DONE)
+_FINAL_ORDER = (*_SYNC_ORDER, layout.MODEL_PT, layout.TARGET_PT, layout.DONE)
 
 #: How often a run whose worker process or node died is sent out again, from the last checkpoint
 #: the driver received, before it is reported as failed (an error of the run itself is not).

@@ -1,16 +1,13 @@
-"""The results store: where a run's files live, and how they are written so that a crash never
-leaves a half-written one.
+"""The results store: how a run's files are written so that a crash never leaves a half-written
+one (where they live and what they hold: :mod:`dqnrobot.layout`).
 
-Every whole file (config.json, model.pt, checkpoint.pt, DONE) is written to a temporary name in the
-same folder, fsynced, then moved over the real name with ``os.replace`` (atomic on POSIX). The CSV
-logs are append-only; each append is flushed and fsynced, and a checkpoint records their byte
+Every whole file (config.json, target.pt, checkpoint.pt, DONE) is written to a temporary name in
+the same folder, fsynced, then moved over the real name with ``os.replace`` (atomic on POSIX). The
+CSV logs are append-only; each append is flushed and fsynced, and a checkpoint records their byte
 lengths so that a resume can cut off the rows written after it (they are regenerated identically).
-
-Layout (docs/ARCHITECTURE.md): ``<out>/<method>/seed-<k>/`` with config.json, evals.csv,
-train.csv, trajectories.csv, probe.csv, model.pt, checkpoint.pt and DONE. The lock of a run
-folder lives beside it, ``<out>/<method>/.seed-<k>.lock``, so that ``--force`` can move the
-folder aside while holding it; it exists only while a process trains the run (or after one
-was killed).
+The lock of a run folder lives beside it, ``<out>/<method>/.seed-<k>.lock``, so that ``--force``
+can move the folder aside while holding it; it exists only while a process trains the run (or
+after one was killed).
 """
 
 from __future__ import annotations
@@ -22,6 +19,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -31,85 +29,7 @@ import torch
 
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import faults
-
-CONFIG_JSON = "config.json"
-EVALS_CSV = "evals.csv"
-TRAIN_CSV = "train.csv"
-TRAJECTORIES_CSV = "trajectories.csv"
-PROBE_CSV = "probe.csv"
-MODEL_PT = "model.pt"
-CHECKPOINT_PT = "checkpoint.pt"
-DONE = "DONE"
-
-EVALS_COLUMNS = (
-    "test",
-    "step",
-    "reward",
-    "steps",
-    "collided",
-    "reuse_fired",
-    "start_index",
-    "wall_time",
-)
-#: One row per test start per test (the probe, experiment/probe.py).
-PROBE_COLUMNS = (
-    "test",
-    "step",
-    "start_index",
-    "reward",
-    "steps",
-    "collided",
-    "far_share",
-    "seconds",
-)
-TRAIN_COLUMNS = (
-    "episode",
-    "step",
-    "steps",
-    "return",
-    "collisions",
-    "mean_loss",
-    "mean_max_q",
-    "wall_time",
-)
-TRAJECTORY_COLUMNS = (
-    "test",
-    "start_index",
-    "t",
-    "x",
-    "y",
-    "heading",
-    "action",
-    "reward",
-    "collided",
-    "min_sensor",
-    "q0",
-    "q1",
-    "q2",
-    "q3",
-)
-
-
-def run_dir(out: Path, method: str, seed: int) -> Path:
-    """The folder of one (method, seed) run.
-
-    Args:
-        out: the results directory (``--out``).
-        method: the results-folder name of the method (``method-d``).
-        seed: the seed, >= 0.
-    """
-    return Path(out) / method / f"seed-{seed}"
-
-
-def lock_path(rdir: Path) -> Path:
-    """The lock file of a run folder; beside it, not inside, so the folder can be moved aside."""
-    return rdir.parent / f".{rdir.name}.lock"
-
-
-def is_done(rdir: Path) -> bool:
-    """True when the run in ``rdir`` finished (its DONE marker exists)."""
-    return (rdir / DONE).is_file()
-
+from dqnrobot.layout import CONFIG_JSON, is_done, lock_path
 
 # --- atomic whole-file writes ------------------------------------------------------------------
 
@@ -166,6 +86,53 @@ def atomic_torch_save(path: Path, obj: Any) -> None:
     """``torch.save`` to a temporary file, then moved over ``path`` (see
     :func:`atomic_write_bytes`); streamed, so a large replay memory is not copied in memory."""
     _atomic_write(path, lambda f: torch.save(obj, f))
+
+
+# --- the final network -------------------------------------------------------------------------
+
+
+def save_target_network(path: Path, state: Mapping[str, torch.Tensor]) -> None:
+    """Write a run's final target network as its published form: the weights only, in float16,
+    in torch's zip format with every entry deflated (``torch.load(weights_only=True)`` reads it).
+
+    Float16 keeps 11 significant bits, more than the bfloat16 copy the training's own test runs
+    drive with (docs/choices/analysis.md); it halves the file.
+
+    Args:
+        path: the file (``target.pt``).
+        state: the network's ``state_dict()`` (float32 tensors).
+    """
+    half = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in state.items()}
+    raw = io.BytesIO()
+    torch.save(half, raw)
+    raw.seek(0)
+    packed = io.BytesIO()
+    with (
+        zipfile.ZipFile(raw) as src,
+        zipfile.ZipFile(packed, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as dst,
+    ):
+        for item in src.infolist():
+            # Keep the entry names and order torch wrote: its reader looks them up by name.
+            dst.writestr(item.filename, src.read(item.filename))
+    atomic_write_bytes(path, packed.getvalue())
+
+
+def load_target_network_state(path: Path) -> dict[str, torch.Tensor]:
+    """The float32 state dict of a ``target.pt`` (see :func:`save_target_network`).
+
+    Raises:
+        DqnRobotError: when the file is missing, unreadable or holds no tensors.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise DqnRobotError(f"missing network file: {path}") from None
+    except Exception as e:  # torch raises several types for a truncated or foreign file
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DqnRobotError(f"cannot read {path}: {reason}") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise DqnRobotError(f"{path} holds no network weights")
+    return {k: v.float() for k, v in state.items()}
 
 
 # --- checkpoints -------------------------------------------------------------------------------

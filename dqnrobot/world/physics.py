@@ -16,9 +16,7 @@ from typing import Any
 import numpy as np
 import pymunk
 
-#: Actions, in the paper's order (a1..a4).
-FORWARD, TURN_RIGHT, TURN_LEFT, BACKWARD = 0, 1, 2, 3
-ACTION_NAMES = ("forward", "right", "left", "backward")
+from dqnrobot.actions import BACKWARD, FORWARD, TURN_LEFT, TURN_RIGHT
 
 #: pymunk collision type of the robot's disc (walls keep the default, 0).
 ROBOT_TYPE = 1

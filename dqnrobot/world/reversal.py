@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import functools
 
-from dqnrobot.world.physics import FORWARD, TURN_LEFT, TURN_RIGHT, Physics, RobotSpec
+from dqnrobot.actions import FORWARD, TURN_LEFT, TURN_RIGHT
+from dqnrobot.world.physics import Physics, RobotSpec
 from dqnrobot.world.track import Track
 
 #: Actions that survive this many steps (0.8 m of forward travel) count as getting away.

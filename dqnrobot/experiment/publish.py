@@ -1,0 +1,134 @@
+"""Publishing finished runs: the form in which results are committed (``results/paper``,
+``results/studies/<name>``) and read back on a fresh clone.
+
+A published run folder holds what the report, the figures, ``evaluate`` and ``video`` need, and
+nothing a resume needs: ``config.json``, ``evals.csv``, ``DONE``, ``target.pt`` (the final
+target network, float16 weights only) and the per-step logs compressed (``train.csv.xz``,
+``trajectories.csv.xz``, ``probe.csv.xz``); a method folder's ``eval-<track>-trajectories.csv``
+is compressed the same way. ``checkpoint.pt`` (the replay memory) stays where it is and is
+ignored by git. A published run still counts as finished for ``run`` and ``study``: they skip it.
+
+Publishing is done in place and changes no number: each compressed file is read back and
+compared with the plain one before the plain one goes.
+"""
+
+from __future__ import annotations
+
+import lzma
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dqnrobot import layout
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
+
+#: The per-step logs of a run that are published compressed (the small ones stay plain).
+COMPRESSED_LOGS = (layout.TRAIN_CSV, layout.TRAJECTORIES_CSV, layout.PROBE_CSV)
+_EVAL_TRAJECTORIES = re.compile(r"^eval-.+-trajectories\.csv$")
+_SEED_DIR = re.compile(r"^seed-\d+$")
+
+
+@dataclass
+class Published:
+    """What :func:`publish` did.
+
+    Attributes:
+        runs: the finished run folders, now in published form.
+        unfinished: run folders without DONE, left as they are.
+        files: every file a commit of the published runs needs.
+    """
+
+    runs: list[Path] = field(default_factory=list)
+    unfinished: list[Path] = field(default_factory=list)
+    files: list[Path] = field(default_factory=list)
+
+
+def compress_file(path: Path) -> Path:
+    """Replace ``path`` by its compressed twin (``path.xz``), checked by reading it back.
+
+    Returns:
+        The compressed file.
+    """
+    data = path.read_bytes()
+    packed = lzma.compress(data, preset=9)
+    if lzma.decompress(packed) != data:  # pragma: no cover - lzma itself is checked upstream
+        raise DqnRobotError(f"compressing {path} did not give the file back; it is left as is")
+    twin = layout.compressed(path)
+    store.atomic_write_bytes(twin, packed)
+    path.unlink()
+    return twin
+
+
+def _target_from_model(rdir: Path) -> None:
+    # A run made before target.pt existed has its networks only in model.pt.
+    import torch
+
+    old = rdir / layout.MODEL_PT
+    try:
+        state = torch.load(old, map_location="cpu", weights_only=True)["target"]
+    except Exception as e:  # a truncated or foreign file: one line naming it
+        raise DqnRobotError(f"cannot read the target network of {old}: {e}") from None
+    store.save_target_network(rdir / layout.TARGET_PT, state)
+
+
+def publish_run(rdir: Path) -> list[Path]:
+    """Put one finished run folder in published form.
+
+    Returns:
+        The run's published files.
+
+    Raises:
+        DqnRobotError: when the run has no DONE, or no network to publish.
+    """
+    rdir = Path(rdir)
+    if not layout.is_done(rdir):
+        raise DqnRobotError(f"{rdir} is not finished (no {layout.DONE}); nothing to publish")
+    if not (rdir / layout.TARGET_PT).is_file():
+        if not (rdir / layout.MODEL_PT).is_file():
+            raise DqnRobotError(f"{rdir} has {layout.DONE} but no {layout.TARGET_PT}")
+        _target_from_model(rdir)
+    for name in COMPRESSED_LOGS:
+        if (rdir / name).is_file():
+            compress_file(rdir / name)
+    names = (layout.CONFIG_JSON, layout.EVALS_CSV, layout.TARGET_PT, layout.DONE)
+    files = [rdir / n for n in names]
+    files += [layout.compressed(rdir / n) for n in COMPRESSED_LOGS]
+    return [f for f in files if f.is_file()]
+
+
+def publish(results: Path) -> Published:
+    """Publish every finished run under ``results``: a results directory, a study's folder (its
+    cells) or any folder above them. Unfinished runs are left alone and listed.
+
+    Args:
+        results: the folder to walk.
+
+    Raises:
+        DqnRobotError: when ``results`` is not a directory.
+    """
+    results = Path(results)
+    if not results.is_dir():
+        raise DqnRobotError(f"results directory not found: {results}")
+    out = Published()
+    run_dirs = sorted(
+        p.parent for p in results.rglob(layout.CONFIG_JSON) if _SEED_DIR.match(p.parent.name)
+    )
+    for rdir in run_dirs:
+        if not layout.is_done(rdir):
+            out.unfinished.append(rdir)
+            continue
+        out.files += publish_run(rdir)
+        out.runs.append(rdir)
+    method_dirs = sorted({r.parent for r in out.runs})
+    for mdir in method_dirs:
+        for path in sorted(mdir.iterdir()):
+            if _EVAL_TRAJECTORIES.match(path.name):
+                compress_file(path)
+        for path in sorted(mdir.iterdir()):
+            if path.name.startswith("eval-") and path.is_file():
+                out.files.append(path)
+    # What the analysis wrote from them: REPORT.md, or a study's STUDY.md and its file.
+    for pattern in ("README.md", "REPORT.md", "STUDY.md", "study.toml", "figures/*.png"):
+        out.files += sorted(results.glob(pattern))
+    return out

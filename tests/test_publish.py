@@ -1,0 +1,163 @@
+"""Publishing finished runs (``dqnrobot publish``): the committed form reads back to the same
+numbers, the same report and the same evaluation, and counts as finished for the runner."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dqnrobot import layout
+from dqnrobot.analysis import results as res
+from dqnrobot.analysis.report import write_report
+from dqnrobot.cli import app
+from dqnrobot.experiment import store
+from dqnrobot.experiment.publish import publish
+
+# 64 warm-up steps, then 2 tests 32 steps apart; test runs of at most 15 steps.
+TINY = [
+    "warmup_steps=64",
+    "test_interval=32",
+    "num_tests=2",
+    "target_update_interval=32",
+    "replay_capacity=500",
+    "test_max_steps=15",
+    "batch_size=8",
+    "train_max_steps=60",
+]
+SETS = [a for s in TINY for a in ("--set", s)]
+
+
+def _cli(*args: str) -> str:
+    if args[0] == "run":
+        args = (*args, *SETS)
+    r = CliRunner().invoke(app, list(args))
+    assert r.exit_code == 0, r.output
+    return r.output
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """method-c, seeds 0 and 1, evaluated on the figure 8; seed 2 left unfinished."""
+    out = tmp_path_factory.mktemp("trained")
+    _cli(
+        "run", "method-c", "--seeds", "2", "--out", str(out), "--no-progress", "--jobs", "1", *SETS
+    )
+    _cli("evaluate", "method-c", "--track", "figure8", "--results", str(out))
+    return out
+
+
+def _tables(results: Path) -> dict[str, pd.DataFrame]:
+    runs = layout.find_runs(results)
+    return {
+        "evals": res.load_evals(runs),
+        "train": res.load_train(runs),
+        "trajectories": res.load_trajectories(runs),
+        "probe": res.load_probe(runs),
+        "eval": res.load_eval(results, "method-c", "figure8"),
+        "eval_traj": res.load_eval_trajectories(results, "method-c", "figure8"),
+    }
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_a_published_run_reads_back_to_the_same_numbers_and_report(
+    trained: Path, tmp_path: Path
+) -> None:
+    plain = tmp_path / "plain"
+    shutil.copytree(trained, plain)
+    before = _tables(plain)
+    report_before = write_report(plain).read_text()
+
+    done = publish(plain)
+
+    rdir = plain / "method-c" / "seed-0"
+    assert done.runs == [plain / "method-c" / "seed-0", plain / "method-c" / "seed-1"]
+    for name in ("train.csv", "trajectories.csv", "probe.csv"):
+        assert not (rdir / name).exists() and (rdir / f"{name}.xz").is_file()
+    assert not (plain / "method-c" / "eval-figure8-trajectories.csv").exists()
+    assert (plain / "method-c" / "eval-figure8-trajectories.csv.xz").is_file()
+    # The small files stay plain and readable.
+    assert (rdir / "evals.csv").is_file() and (plain / "method-c" / "eval-figure8.csv").is_file()
+    # The files to commit: none of the checkpoint or the float32 networks.
+    names = {p.name for p in done.files}
+    assert {"config.json", "evals.csv", "target.pt", "DONE", "train.csv.xz", "REPORT.md"} <= names
+    assert not names & {"checkpoint.pt", "model.pt"}
+
+    after = _tables(plain)
+    for key, table in before.items():
+        pd.testing.assert_frame_equal(table, after[key], check_exact=True)
+    assert write_report(plain).read_text() == report_before
+
+
+def test_the_published_network_is_the_final_target_in_float16(trained: Path) -> None:
+    rdir = trained / "method-c" / "seed-0"
+    raw = torch.load(rdir / "target.pt", weights_only=True)
+    full = torch.load(rdir / "model.pt", weights_only=True)["target"]
+    assert set(raw) == set(full)
+    for k, v in raw.items():
+        assert v.dtype == torch.float16
+        assert torch.equal(v, full[k].half())
+    # weights only, deflated: well under half the float32 tensors' bytes
+    fp32_bytes = sum(t.numel() * 4 for t in full.values())
+    assert (rdir / "target.pt").stat().st_size < 0.5 * fp32_bytes
+
+
+def test_a_published_run_is_skipped_as_finished_and_evaluates_the_same(
+    trained: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "published"
+    shutil.copytree(trained, out)
+    publish(out)
+    for rdir in out.glob("method-c/seed-*"):
+        for name in ("checkpoint.pt", "model.pt"):  # what a fresh clone lacks
+            (rdir / name).unlink()
+    before = _digest(out)
+    r = CliRunner().invoke(
+        app, ["run", "method-c", "--seeds", "2", "--out", str(out), "--no-progress", *SETS]
+    )
+    assert r.exit_code == 0, r.output
+    assert r.output.count("finished") == 2 and "skipped" in r.output
+    assert _digest(out) == before
+    old = pd.read_csv(out / "method-c" / "eval-figure8.csv")
+    _cli("evaluate", "method-c", "--track", "figure8", "--results", str(out))
+    pd.testing.assert_frame_equal(pd.read_csv(out / "method-c" / "eval-figure8.csv"), old)
+    # The new plain trajectories replace the published twin: one copy, the new one.
+    assert (out / "method-c" / "eval-figure8-trajectories.csv").is_file()
+    assert not (out / "method-c" / "eval-figure8-trajectories.csv.xz").exists()
+
+
+def test_unfinished_runs_are_left_alone_and_old_runs_get_their_target(
+    trained: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "mixed"
+    shutil.copytree(trained, out)
+    unfinished = out / "method-c" / "seed-1"
+    (unfinished / "DONE").unlink()
+    kept = _digest(unfinished)
+    old = out / "method-c" / "seed-0"
+    (old / "target.pt").unlink()  # a run made before target.pt existed
+    done = publish(out)
+    assert done.runs == [old] and done.unfinished == [unfinished]
+    assert _digest(unfinished) == kept
+    want = torch.load(old / "model.pt", weights_only=True)["target"]
+    got = store.load_target_network_state(old / "target.pt")
+    for k, v in got.items():
+        assert torch.equal(v, want[k].half().float())
+
+
+def test_publish_of_a_missing_folder_is_one_error_line(tmp_path: Path) -> None:
+    r = CliRunner().invoke(app, ["publish", str(tmp_path / "nowhere")])
+    assert r.exit_code == 2
+    assert r.stderr.strip() == f"error: results directory not found: {tmp_path / 'nowhere'}"

@@ -1,0 +1,104 @@
+"""The committed results regenerate (issue 14): ``dqnrobot report`` on the committed files of
+``results/paper`` and ``results/studies/<name>`` gives the committed REPORT.md / STUDY.md again,
+byte for byte apart from wall times, and ``dqnrobot plot`` redraws every committed figure.
+
+Only the files git tracks are copied (a fresh clone has nothing else), into a scratch folder at
+the same relative path, since the reports name the folder they were written from.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from dqnrobot.analysis.figures import plot_all
+from dqnrobot.analysis.report import render_report
+from dqnrobot.analysis.study_report import plot_study, render_study
+from dqnrobot.experiment.study import load_study
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = Path("results/paper")
+STUDIES = Path("results/studies")
+
+
+def _tracked(folder: Path) -> list[Path]:
+    """The files of ``folder`` (relative to the repository) that git tracks; every file where
+    the checkout is not a git repository (an unpacked source archive)."""
+    try:
+        out = subprocess.run(
+            ["git", "ls-files", "-z", "--", str(folder)],
+            cwd=REPO,
+            capture_output=True,
+            check=True,
+        ).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return [p.relative_to(REPO) for p in (REPO / folder).rglob("*") if p.is_file()]
+    return [Path(p) for p in out.decode().split("\0") if p]
+
+
+def _copy_tracked(folder: Path, root: Path) -> Path:
+    for rel in _tracked(folder):
+        dest = root / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(REPO / rel, dest)
+    return root / folder
+
+
+def _without_wall_times(text: str) -> str:
+    """The text with the wall-time section's numbers (the only thing a rerun changes) masked."""
+    head, sep, rest = text.partition("\n## Wall time\n")
+    if not sep:
+        return text
+    section, nxt, tail = rest.partition("\n## ")
+    section = re.sub(r"\d[\d:.,%]*", "#", section)
+    return head + sep + section + nxt + tail
+
+
+def _published_studies() -> list[str]:
+    return sorted(p.parent.name for p in (REPO / STUDIES).glob("*/STUDY.md"))
+
+
+def test_the_mask_hides_only_the_wall_times() -> None:
+    a = "x 1\n## Wall time\n| (a) | 2 | 0:01:02 | 12.5% |\n## Config\nkey 3\n"
+    b = "x 1\n## Wall time\n| (a) | 2 | 0:09:59 | 14.0% |\n## Config\nkey 3\n"
+    assert _without_wall_times(a) == _without_wall_times(b)
+    assert _without_wall_times(a) != _without_wall_times(b.replace("key 3", "key 4"))
+    assert _without_wall_times(a) != _without_wall_times(a.replace("x 1", "x 2"))
+
+
+@pytest.mark.skipif(
+    not (REPO / PAPER / "REPORT.md").is_file(), reason="results/paper/ is not published yet"
+)
+def test_the_paper_protocol_report_and_figures_regenerate(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = _copy_tracked(PAPER, tmp_path)
+    committed = (folder / "REPORT.md").read_text()
+    figures = sorted(p.name for p in (folder / "figures").glob("*.png"))
+    shutil.rmtree(folder / "figures")
+    monkeypatch.chdir(tmp_path)
+    drawn = sorted(p.name for p in plot_all(PAPER))
+    assert set(figures) <= set(drawn)
+    assert _without_wall_times(render_report(PAPER)) == _without_wall_times(committed)
+
+
+@pytest.mark.parametrize("name", _published_studies() or ["(none)"])
+def test_a_published_study_report_and_figures_regenerate(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if name == "(none)":
+        pytest.skip("no study under results/studies/ is published yet")
+    folder = _copy_tracked(STUDIES / name, tmp_path)
+    committed = (folder / "STUDY.md").read_text()
+    figures = sorted(p.name for p in (folder / "figures").glob("*.png"))
+    shutil.rmtree(folder / "figures")
+    monkeypatch.chdir(tmp_path)
+    study = load_study(name)
+    out = STUDIES / name
+    drawn = sorted(p.name for p in plot_study(study, out))
+    assert figures == drawn
+    assert render_study(study, out) == committed
