@@ -163,7 +163,7 @@ def publish(
         bool, typer.Option("--files", help="Print every file to commit, one per line.")
     ] = False,
 ) -> None:
-    """Put the finished runs under RESULTS in the committed form (final network in float16,
+    """Put the finished runs under RESULTS in the committed form (final network in bfloat16,
     per-step logs compressed); unfinished runs are left alone."""
     from dqnrobot.experiment.publish import publish as publish_results
 

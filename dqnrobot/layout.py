@@ -9,7 +9,7 @@ it from here (docs/ARCHITECTURE.md, "Results layout")::
         probe.csv          one row per test start per test (beyond the paper)
         train.csv          one row per learning episode
         trajectories.csv   one row per step of every test run
-        target.pt          the final target network: weights only, float16, compressed
+        target.pt          the final target network: weights only, bfloat16, compressed
         model.pt           every network in float32: online, target, best target (never published)
         checkpoint.pt      everything a resume needs, replay memory included (never published)
         DONE               written last
@@ -87,6 +87,9 @@ TRAJECTORY_COLUMNS = (
     "min_sensor",
     *Q_COLUMNS,
 )
+#: Decimals of a trajectory row's pose (m, rad) and minimum sensor reading (m): a micrometre,
+#: far finer than anything drawn or tested, and half the bytes of the shortest exact float.
+TRAJECTORY_DECIMALS = 6
 #: Experiment 2's summary, one row per (seed, start).
 EVAL_COLUMNS = (
     "seed",

@@ -101,14 +101,22 @@ def test_a_published_run_reads_back_to_the_same_numbers_and_report(
     assert write_report(plain).read_text() == report_before
 
 
-def test_the_published_network_is_the_final_target_in_float16(trained: Path) -> None:
+def test_trajectories_keep_a_micrometre(trained: Path) -> None:
+    traj = pd.read_csv(trained / "method-c" / "seed-0" / "trajectories.csv", dtype=str)
+    for col in ("x", "y", "heading", "min_sensor"):
+        decimals = traj[col].str.partition(".")[2].str.len()
+        assert decimals.max() <= layout.TRAJECTORY_DECIMALS
+        assert decimals.max() >= layout.TRAJECTORY_DECIMALS - 1  # rounded, not truncated to less
+
+
+def test_the_published_network_is_the_final_target_in_bfloat16(trained: Path) -> None:
     rdir = trained / "method-c" / "seed-0"
     raw = torch.load(rdir / "target.pt", weights_only=True)
     full = torch.load(rdir / "model.pt", weights_only=True)["target"]
     assert set(raw) == set(full)
     for k, v in raw.items():
-        assert v.dtype == torch.float16
-        assert torch.equal(v, full[k].half())
+        assert v.dtype == torch.bfloat16
+        assert torch.equal(v, full[k].bfloat16())
     # weights only, deflated: well under half the float32 tensors' bytes
     fp32_bytes = sum(t.numel() * 4 for t in full.values())
     assert (rdir / "target.pt").stat().st_size < 0.5 * fp32_bytes
@@ -154,7 +162,7 @@ def test_unfinished_runs_are_left_alone_and_old_runs_get_their_target(
     want = torch.load(old / "model.pt", weights_only=True)["target"]
     got = store.load_target_network_state(old / "target.pt")
     for k, v in got.items():
-        assert torch.equal(v, want[k].half().float())
+        assert torch.equal(v, want[k].bfloat16().float())
 
 
 def test_publish_of_a_missing_folder_is_one_error_line(tmp_path: Path) -> None:

@@ -3,7 +3,7 @@
 
 A published run folder holds what the report, the figures, ``evaluate`` and ``video`` need, and
 nothing a resume needs: ``config.json``, ``evals.csv``, ``DONE``, ``target.pt`` (the final
-target network, float16 weights only) and the per-step logs compressed (``train.csv.xz``,
+target network, bfloat16 weights only) and the per-step logs compressed (``train.csv.xz``,
 ``trajectories.csv.xz``, ``probe.csv.xz``); a method folder's ``eval-<track>-trajectories.csv``
 is compressed the same way. ``checkpoint.pt`` (the replay memory) stays where it is and is
 ignored by git. A published run still counts as finished for ``run`` and ``study``: they skip it.

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from dqnrobot.actions import TURN_LEFT, TURN_RIGHT
+from dqnrobot.layout import TRAJECTORY_DECIMALS
 
 #: Called once per state of an episode with ``(obs, q, info, env)``: the video hooks in here.
 StepHook = Callable[[np.ndarray, np.ndarray, dict[str, Any], Any], None]
@@ -70,16 +71,16 @@ def greedy_episode(
         if hook is not None:
             hook(obs, q, info, env)
         action = int(np.argmax(q))
-        x, y, heading = info["pose"]
-        min_sensor = float(np.min(info["sensors"]))
+        x, y, heading = (round(float(v), TRAJECTORY_DECIMALS) for v in info["pose"])
+        min_sensor = round(float(np.min(info["sensors"])), TRAJECTORY_DECIMALS)
         obs, reward, terminated, truncated, info = env.step(action)
         ep.collided = bool(info["collided"])
         ep.rows.append(
             {
                 "t": ep.steps,
-                "x": float(x),
-                "y": float(y),
-                "heading": float(heading),
+                "x": x,
+                "y": y,
+                "heading": heading,
                 "action": action,
                 "reward": float(reward),
                 "collided": ep.collided,

@@ -92,17 +92,18 @@ def atomic_torch_save(path: Path, obj: Any) -> None:
 
 
 def save_target_network(path: Path, state: Mapping[str, torch.Tensor]) -> None:
-    """Write a run's final target network as its published form: the weights only, in float16,
+    """Write a run's final target network as its published form: the weights only, in bfloat16,
     in torch's zip format with every entry deflated (``torch.load(weights_only=True)`` reads it).
 
-    Float16 keeps 11 significant bits, more than the bfloat16 copy the training's own test runs
-    drive with (docs/choices/analysis.md); it halves the file.
+    Bfloat16 because the training's own test runs drive the target's bfloat16 copy (the CPU
+    engine's ``.to(torch.bfloat16)``, the same bits), and it halves the file
+    (docs/choices/analysis.md).
 
     Args:
         path: the file (``target.pt``).
         state: the network's ``state_dict()`` (float32 tensors).
     """
-    half = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in state.items()}
+    half = {k: v.detach().to("cpu", torch.bfloat16).contiguous() for k, v in state.items()}
     raw = io.BytesIO()
     torch.save(half, raw)
     raw.seek(0)
