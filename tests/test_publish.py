@@ -10,26 +10,19 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
+from test_probe import TINY  # 2 tests of a few dozen steps, the probe on
 from typer.testing import CliRunner
 
 from dqnrobot import layout
 from dqnrobot.analysis import results as res
 from dqnrobot.analysis.report import write_report
 from dqnrobot.cli import app
+from dqnrobot.config import load_config
 from dqnrobot.experiment import store
+from dqnrobot.experiment.evaluate import evaluate_method
+from dqnrobot.experiment.loop import train_seed
 from dqnrobot.experiment.publish import publish
 
-# 64 warm-up steps, then 2 tests 32 steps apart; test runs of at most 15 steps.
-TINY = [
-    "warmup_steps=64",
-    "test_interval=32",
-    "num_tests=2",
-    "target_update_interval=32",
-    "replay_capacity=500",
-    "test_max_steps=15",
-    "batch_size=8",
-    "train_max_steps=60",
-]
 SETS = [a for s in TINY for a in ("--set", s)]
 
 
@@ -43,12 +36,12 @@ def _cli(*args: str) -> str:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """method-c, seeds 0 and 1, evaluated on the figure 8; seed 2 left unfinished."""
+    """method-c, seeds 0 and 1, evaluated on the figure 8 (in this process: no pool to start)."""
     out = tmp_path_factory.mktemp("trained")
-    _cli(
-        "run", "method-c", "--seeds", "2", "--out", str(out), "--no-progress", "--jobs", "1", *SETS
-    )
-    _cli("evaluate", "method-c", "--track", "figure8", "--results", str(out))
+    config = load_config("method-c", None, TINY)
+    for seed in (0, 1):
+        train_seed(config, seed, layout.run_dir(out, "method-c", seed), method="method-c")
+    evaluate_method("method-c", track="figure8", results=out)
     return out
 
 
