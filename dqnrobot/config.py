@@ -45,7 +45,7 @@ class Config:
     actuator_noise: float  #: SD of the random factor on each action's distance and angle
     far_distance: float  #: +10 when every sensor reads at least this (m)
     collision_terminal: bool  #: a collision ends the episode for the target (false: bootstrap)
-    restart_heading: str  #: after a collision face "road" (a road direction) or "random"
+    restart_heading: str  #: after a collision face "road" (a road direction), "four" or "random"
     train_max_steps: int  #: learning episodes without a collision end here (truncated)
     warmup_steps: int  #: steps that only collect experience (paper: 10,000)
     test_interval: int  #: learning steps between test runs (paper: 5,000)
@@ -89,7 +89,7 @@ _TYPES = {"str": str, "int": int, "float": float, "bool": bool}
 _CHOICES = {
     "camera": ("body", "nobody"),
     "camera_preset": ("ours", "webots"),
-    "restart_heading": ("road", "random"),
+    "restart_heading": ("road", "four", "random"),
     "reuse_measure": ("test", "probe"),
     "loss": ("mse", "huber"),
     "device": ("cpu", "cuda", "auto"),

@@ -56,8 +56,9 @@ RECOVER_MIN_GAIN = 0.001
 #: Top-down render size (pixels) of the longer arena side.
 RENDER_SIZE = 400
 
-#: After a collision the robot faces one of the two road directions ("road") or any ("random").
-RESTART_HEADINGS = ("road", "random")
+#: After a collision the robot faces one of the two road directions ("road"), one of the four
+#: directions up/down/left/right the training start draws from ("four"), or any ("random").
+RESTART_HEADINGS = ("road", "four", "random")
 
 _START_KINDS = ("train", "test", "recover")
 _OPTION_KEYS = ("start", "index", "pose")
@@ -78,8 +79,9 @@ class RobotEnv(gym.Env):
         camera_geometry: the camera's geometry when not the mount's default
             (``dqnrobot.world.camera.mount_geometry(mount, hfov_deg=..., ...)``).
         far_distance: +10 when every sensor reads at least this (m).
-        restart_heading: after a collision, face one of the two road directions (``"road"``)
-            or a uniformly random heading (``"random"``, the paper's words read literally).
+        restart_heading: after a collision, face one of the two road directions (``"road"``),
+            one of the four directions up/down/left/right (``"four"``, the set §6.1.1 draws the
+            initial direction from) or a uniformly random heading (``"random"``).
         center_line: paint the white center line (False: the road is plain gray).
         camera_noise: SD of Gaussian noise added to every RGB channel of every pixel, as a
             share of the full range (Webots' ``Camera.noise``); 0 = none.
@@ -167,7 +169,8 @@ class RobotEnv(gym.Env):
                 directions), ``{"start": "test"}`` (random of the test poses),
                 ``{"start": "train"|"test", "index": i}``, ``{"pose": (x, y, heading)}``, or
                 ``{"start": "recover"}`` (back up from where the last episode ended until
-                roughly on the center line, then face one of the two road directions at random).
+                roughly on the center line, then face a direction drawn as ``restart_heading``
+                says).
 
         Raises:
             DqnRobotError: an unknown option, start kind or index.
@@ -311,6 +314,10 @@ class RobotEnv(gym.Env):
         if self.restart_heading == "random":
             # The paper's "restarted in a randomly selected direction", read literally.
             return x, y, wrap_angle(float(self.np_random.uniform(-math.pi, math.pi)))
+        if self.restart_heading == "four":
+            # The same four directions the paper's training start draws from (§6.1.1).
+            quarter = int(self.np_random.integers(4))
+            return x, y, wrap_angle(quarter * math.pi / 2)
         # One of the two road directions, not a random absolute one: inside a loop most
         # absolute directions face a wall a few centimetres away.
         flip = int(self.np_random.integers(2))

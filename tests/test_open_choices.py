@@ -47,7 +47,7 @@ def test_a_preset_sets_the_camera_keys_and_a_key_beside_it_wins() -> None:
         ("body_camera_height=0.2", "body_camera_height = 0.2 is out of range"),
         ("nobody_camera_forward=0.1", "nobody_camera_forward = 0.1 is out of range"),
         ("far_distance=0.9", "far_distance = 0.9 is out of range"),
-        ("restart_heading=north", "restart_heading = 'north'; choose one of road, random"),
+        ("restart_heading=north", "restart_heading = 'north'; choose one of road, four, random"),
         ("camera_noise=-0.1", "camera_noise = -0.1 is out of range"),
         ("rmsprop_momentum=1.0", "rmsprop_momentum = 1.0 is out of range"),
     ],
@@ -89,6 +89,20 @@ def test_random_restart_heading_is_any_direction() -> None:
         offsets.append(abs(math.sin(h - tangent)))
     # "road" gives sin = 0 every time; a uniform heading almost never does
     assert max(offsets) > 0.3 and sum(o > 1e-6 for o in offsets) == 8
+
+
+def test_four_restart_headings_are_the_training_starts_directions() -> None:
+    env = RobotEnv(restart_heading="four")
+    headings = set()
+    for seed in range(12):
+        env.reset(seed=seed, options={"pose": (2.05, 1.5, -0.4)})
+        term = False
+        while not term:
+            _, _, term, _, info = env.step(FORWARD)
+        _, info = env.reset(options={"start": "recover"})
+        headings.add(round(math.degrees(info["pose"][2])) % 360)
+    # up/down/left/right only, and more than the two a road direction gives
+    assert headings <= {0, 90, 180, 270} and len(headings) >= 3
 
 
 def test_without_the_center_line_no_pixel_is_white() -> None:
