@@ -283,5 +283,23 @@ def bench_verify() -> None:
         raise typer.Exit(1)
 
 
+@bench_app.command("orders")
+@_clean_errors
+def bench_orders(
+    seed: Annotated[int, typer.Option(help="Seed of the probe batches.")] = 0,
+    only: Annotated[
+        list[str] | None,
+        typer.Option("--only", help="Only this kernel family, e.g. 'conv2 forward' (repeatable)."),
+    ] = None,
+) -> None:
+    """Find by experiment the order in which oneDNN sums each product the AMX kernels replace,
+    one line per kernel family: the order that matches and each rejected order's mismatches;
+    exit status 1 when a documented order does not match here (docs/choices/speed.md)."""
+    from dqnrobot.bench.orders import bench_orders as _orders
+
+    if not _orders(seed=seed, only=only or ()):
+        raise typer.Exit(1)
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app(sys.argv[1:])
