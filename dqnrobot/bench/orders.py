@@ -383,14 +383,18 @@ def _conv1_backward_probe(
         )  # fmt: skip
         return gw, gb
 
-    (gw, gb), impls = _reference(reference)
-    # The 8x8 conv's own weight gradient, which the kernels' self-check compares with
-    with torch.enable_grad():
+    def reference_8x8() -> torch.Tensor:
+        # The 8x8 conv's own weight gradient, which the kernels' self-check compares with
         w8 = torch.zeros((32, 2, 8, 8), dtype=torch.bfloat16).contiguous(memory_format=_CL)
-        w8.requires_grad_(True)
-        F.conv2d(x, w8, None).backward(grad)
+        with torch.enable_grad():
+            w8.requires_grad_(True)
+            F.conv2d(x, w8, None).backward(grad)
+        return w8.grad
+
+    (gw, gb), impls = _reference(reference)
+    gw8, _ = _reference(reference_8x8)
     unfolded = gw.reshape(32, 2, 8, 8).permute(0, 1, 3, 2)  # (o, c, j, kh) -> (o, c, kh, kw)
-    differ = mismatches(w8.grad, _np(unfolded))
+    differ = mismatches(gw8, _np(unfolded))
     note = (
         "the 8x8 conv's own weight gradient (another oneDNN kernel) has the same bits"
         if differ == 0
