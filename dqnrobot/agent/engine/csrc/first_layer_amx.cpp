@@ -133,7 +133,9 @@ void run(const uint8_t* x, const uint16_t* Wt, const float* bias, uint16_t* out,
 // zeroed per image and added), over the output rows oh of an image, and per row over the 43 output
 // columns padded to 44, in VNNI pairs (ow = 2p, 2p + 1), 11 pairs per tile op (22 + 22 columns).
 // The sums are rounded to bf16 once at the end. The bias gradient is one running fp32 sum over
-// (image, oh, ow). Found from its source and by experiment; other splits (16 + 5 or 16 + 16 pairs,
+// (image, oh, column pair); oneDNN adds a pair's odd column first, this kernel the even one: the
+// same sum, as one of the two is zero (they lie in one pool window). Found from its source and by
+// experiment (dqnrobot bench orders, dqnrobot/bench/orders.py); other splits (16 + 5 or 16 + 16 pairs,
 // zero-then-add per image) leave 0-4 of 4,096 weights one bf16 step off. Row 22 and column 42 of
 // the conv output take no gradient (the floor pool drops them) and are skipped: that could change
 // a bit only where a running sum is denormal (the tile unit flushes those).
@@ -307,7 +309,8 @@ std::vector<torch::Tensor> first_layer_wgrad(torch::Tensor pixels, torch::Tensor
             o[h] = _mm512_maskz_mov_epi32((__mmask16)(m1 >> (16 * h)), _mm512_slli_epi32(gh, 16));
             _mm512_store_si512((__m512i*)w.Bb[oh][h][chunk][r], _mm512_or_si512(e[h], o[h]));
           }
-          // oneDNN's bias: one running fp32 sum over (b, oh, ow), ow = 2 px then 2 px + 1
+          // the bias: one running fp32 sum over (b, oh, ow), ow = 2 px then 2 px + 1 (oneDNN adds
+          // 2 px + 1 first: the same sum, one of the two being zero)
           bias0 = _mm512_add_ps(bias0, low_bf16(e[0]));
           bias1 = _mm512_add_ps(bias1, low_bf16(e[1]));
           bias0 = _mm512_add_ps(bias0, high_bf16(o[0]));

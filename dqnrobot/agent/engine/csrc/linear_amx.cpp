@@ -10,7 +10,7 @@
 // here at batch 32 (docs/choices/speed.md).
 //
 // Same bits: bf16 x bf16 products are exact in fp32, so only the order and grouping of the fp32
-// sums matters. oneDNN's (found by experiment, /tmp-scratch): the fp32 accumulator tiles start at
+// sums matters. oneDNN's (found by experiment: dqnrobot bench orders): the fp32 accumulator tiles start at
 // zero, the reduction runs in ascending chunks of 32 bf16, one TDPBF16PS per chunk, the last chunk
 // zero-padded to 32; linear_fwd then adds float(bias) (ATen's addmm hands oneDNN the bias as the
 // "sum" post-op over the bf16 output); one RNE rounding to bf16. Chunks of 16 or 8, descending

@@ -169,8 +169,10 @@ void run(const uint16_t* dy, const uint16_t* Wt, uint16_t* dx, int64_t B) {
 // each image and each kernel tap (kh, kw), one brgemm call whose batch runs over the 4 output rows
 // and whose reduction runs over the 14 output columns in VNNI pairs: per (image, row) one tile op
 // of 7 pairs into fp32 accumulators that carry over from image to image; one rounding to bf16 at
-// the end. The bias gradient is one running fp32 sum over (image, row, column). Zeroing the tiles
-// per image and adding leaves 1-26 of the 32,768 weights one bf16 step off (measured).
+// the end. The bias gradient is one running fp32 sum over (image, row, column pair); oneDNN adds a
+// pair's odd column first, this kernel the even one: the same sum for a pooled gradient, where one
+// of the two is zero (on a dense gradient they can differ). Zeroing the tiles per image
+// and adding leaves 1-26 of the 32,768 weights one bf16 step off (measured; dqnrobot bench orders).
 //
 // Here: M = 16 output channels (A = grad_out transposed, rows oc, K = ow), N = 16 input channels
 // (B = x rows in VNNI pairs along iw, starting at iw = kw: an even and an odd-shifted copy), so the
