@@ -102,3 +102,11 @@ def test_a_published_study_report_and_figures_regenerate(
     drawn = sorted(p.name for p in plot_study(study, out))
     assert figures == drawn
     assert render_study(study, out) == committed
+
+
+def test_all_published_results_fit_60_mb() -> None:
+    tracked = _tracked(Path("results"))
+    total = sum((REPO / p).stat().st_size for p in tracked)
+    assert total <= 60e6, f"results/ holds {total / 1e6:.1f} MB of committed files"
+    # none of what a resume needs: the replay memory and the float32 networks stay local
+    assert not [p for p in tracked if p.name in ("checkpoint.pt", "model.pt")]
