@@ -13,7 +13,8 @@ from test_report import METHODS, NUM_TESTS, build_good, write_run
 
 from dqnrobot import layout
 from dqnrobot.agent.replay import ReplayMemory
-from dqnrobot.analysis.report import evaluate_claims, write_report
+from dqnrobot.analysis.claims import evaluate_claims
+from dqnrobot.analysis.report import write_report
 from dqnrobot.analysis.results import load_probe, probe_scores
 from dqnrobot.config import load_config
 from dqnrobot.experiment import store

@@ -17,7 +17,8 @@ import pandas as pd
 import pytest
 
 from dqnrobot.analysis import stats
-from dqnrobot.analysis.report import evaluate_claims, write_report
+from dqnrobot.analysis.claims import evaluate_claims
+from dqnrobot.analysis.report import write_report
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
 

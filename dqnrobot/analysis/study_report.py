@@ -1,7 +1,7 @@
 """STUDY.md: every claim of SPEC §3 in every cell of a study, and two figures.
 
 Each cell is an ordinary results directory, so its claims are those of ``dqnrobot report``
-(:func:`dqnrobot.analysis.report.evaluate_claims`, the same statistics, measures and verdict
+(:func:`dqnrobot.analysis.claims.evaluate_claims`, the same statistics, measures and verdict
 rules); a claim whose methods a cell did not train is marked as not tested there. Beside the
 verdicts, each method's interquartile mean (IQM, rliable's aggregate) of its per-test score with a
 95 % bootstrap CI over seeds. Figures (``<out>/figures/``): ``study_claims`` (claims x cells,
@@ -21,15 +21,15 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from dqnrobot.analysis import stats  # noqa: E402
-from dqnrobot.analysis.figures import reward_matrix  # noqa: E402
-from dqnrobot.analysis.report import (  # noqa: E402
+from dqnrobot.analysis.claims import (  # noqa: E402
     Claim,
-    _ci,
-    _fmt,
-    _needs,
     evaluate_claims,
+    fmt,
+    fmt_ci,
+    methods_needed,
     test_scores,
 )
+from dqnrobot.analysis.figures import reward_matrix  # noqa: E402
 from dqnrobot.analysis.results import (  # noqa: E402
     atomic_write_text,
     load_evals,
@@ -58,7 +58,7 @@ def _cell_claims(study_out: Path, cell: Cell) -> dict[str, Claim | None]:
         return dict.fromkeys(CLAIM_KEYS)
     present = {r.method for r in runs}
     claims = {c.key: c for c in evaluate_claims(cell_dir, finished=True)}
-    return {k: claims[k] if set(_needs(k)) <= present else None for k in CLAIM_KEYS}
+    return {k: claims[k] if set(methods_needed(k)) <= present else None for k in CLAIM_KEYS}
 
 
 def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, str]]:
@@ -132,7 +132,7 @@ def render_study(study: Study, study_out: Path) -> str:
                 continue
             digits = 2 if key in ("C5", "C6", "C7") else 0
             row.append(
-                f"**{c.verdict}** {_fmt(c.estimate, digits)} {_ci(c.ci, digits)} ({c.seeds})"
+                f"**{c.verdict}** {fmt(c.estimate, digits)} {fmt_ci(c.ci, digits)} ({c.seeds})"
             )
         lines.append(f"| {key} | " + " | ".join(row) + " |")
     lines += [
@@ -151,8 +151,8 @@ def render_study(study: Study, study_out: Path) -> str:
         for m, (matrix, measure) in _score_tables(study_out, cell).items():
             lines.append(
                 f"| `{cell.name}` | {m} | {measure} | {matrix.shape[0]} | "
-                f"{_fmt(stats.iqm(matrix))} {_ci(stats.iqm_ci(matrix))} | "
-                f"{_fmt(float(np.nanmean(matrix)) if matrix.size else float('nan'))} |"
+                f"{fmt(stats.iqm(matrix))} {fmt_ci(stats.iqm_ci(matrix))} | "
+                f"{fmt(float(np.nanmean(matrix)) if matrix.size else float('nan'))} |"
             )
     lines += [
         "",
@@ -183,7 +183,7 @@ def plot_study(study: Study, study_out: Path) -> list[Path]:
                     (j, i), 1, 1, color=_VERDICT_COLOURS[verdict], ec="white"
                 )
             )
-            text = "—" if c is None else _fmt(c.estimate, 2 if key in ("C5", "C6", "C7") else 0)
+            text = "—" if c is None else fmt(c.estimate, 2 if key in ("C5", "C6", "C7") else 0)
             ax.text(j + 0.5, i + 0.5, text, ha="center", va="center", fontsize=7)
     ax.set_xlim(0, len(cells))
     ax.set_ylim(len(CLAIM_KEYS), 0)
