@@ -12,7 +12,7 @@ import torch
 @pytest.fixture(autouse=True, scope="session")
 def one_thread() -> Iterator[None]:
     """One torch thread for the whole suite, in this process and (through OMP_NUM_THREADS, which
-    the runner's ``threads_per_job`` honours) in the processes it spawns: on a shared 2-core
+    the backends' ``threads_per_job`` honours) in the processes it spawns: on a shared 2-core
     machine a second thread only adds contention (measured several times slower)."""
     before_threads, before_env = torch.get_num_threads(), os.environ.get("OMP_NUM_THREADS")
     torch.set_num_threads(1)

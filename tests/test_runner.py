@@ -11,7 +11,8 @@ from dqnrobot import layout
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
-from dqnrobot.experiment.runner import _Bars, _Job, run_methods, threads_per_job
+from dqnrobot.experiment.backends.base import Bars, Job, threads_per_job
+from dqnrobot.experiment.runner import run_methods
 
 TINY = [
     "warmup_steps=200",
@@ -76,8 +77,8 @@ def test_threads_are_shared_out_between_jobs(monkeypatch: pytest.MonkeyPatch) ->
 
 def test_a_progress_bar_per_run_shows_step_test_reward_and_speed(tmp_path: Path) -> None:
     config = load_config("method-b", None, TINY)
-    jobs = [_Job("method-b", s, layout.run_dir(tmp_path, "method-b", s), config) for s in (0, 3)]
-    bars = _Bars(True, jobs)
+    jobs = [Job("method-b", s, layout.run_dir(tmp_path, "method-b", s), config) for s in (0, 3)]
+    bars = Bars(True, jobs)
     try:
         event = {"step": 260, "test": 1, "num_tests": 2, "last_reward": 470.0, "steps_per_s": 123.4}
         bars.update("method-b seed 3", event)

@@ -37,7 +37,7 @@ from torch import nn
 from dqnrobot.config import Config, experiments_dir, load_config
 
 #: Torch threads of every measurement: one, as each of the two jobs of `dqnrobot run` on a
-#: 2-core machine gets (experiment/runner.py, threads_per_job).
+#: 2-core machine gets (experiment/backends/base.py, threads_per_job).
 THREADS = 1
 #: Transitions in the memory of the peak-RSS run (the paper's replay memory).
 FULL_MEMORY = 100_000

@@ -1,0 +1,229 @@
+"""The Ray backend: each (method, seed) is one Ray task that declares the CPUs its torch threads
+use. No disk is shared: the driver sends the files of an unfinished run with the task (so it
+resumes from its checkpoint), the task trains in a temporary folder on its node and sends the
+run's files back after every test (checkpoint included) and at the end; the driver writes them
+into the results directory, holding the run's lock. A driver killed mid-run therefore resumes, on
+the next command, from the last checkpoint it received.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from dqnrobot import layout
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import store
+from dqnrobot.experiment.backends.base import Bars, Job, say, threads_per_job
+
+#: Files a task sends back after each test; checkpoint.pt last, so a driver killed while writing
+#: them leaves CSVs at least as long as the checkpoint records (the resume cuts them back).
+_SYNC_ORDER = (
+    layout.CONFIG_JSON,
+    layout.EVALS_CSV,
+    layout.TRAIN_CSV,
+    layout.TRAJECTORIES_CSV,
+    layout.PROBE_CSV,
+    layout.CHECKPOINT_PT,
+)
+#: ... and at the end; DONE last of all.
+_FINAL_ORDER = (*_SYNC_ORDER, layout.MODEL_PT, layout.TARGET_PT, layout.DONE)
+
+#: How often a run whose worker process or node died is sent out again, from the last checkpoint
+#: the driver received, before it is reported as failed (an error of the run itself is not).
+RAY_RETRIES = 2
+
+
+def _read_files(rdir: Path, names: Sequence[str]) -> dict[str, bytes]:
+    return {n: (rdir / n).read_bytes() for n in names if (rdir / n).is_file()}
+
+
+def _write_files(rdir: Path, files: dict[str, bytes], order: Sequence[str]) -> None:
+    rdir.mkdir(parents=True, exist_ok=True)
+    for name in order:
+        if name in files:
+            store.atomic_write_bytes(rdir / name, files[name])
+
+
+def _ray_task(
+    job: Job, protocol: str | None, threads: int, files: dict[str, bytes], q: Any
+) -> dict[str, Any]:
+    """One (method, seed) on a Ray worker: train in a temporary folder, return the run's files
+    (or ``{"error": why}`` for a DqnRobotError)."""
+    import tempfile
+
+    import ray
+    import torch
+
+    from dqnrobot.experiment.loop import train_seed
+
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory(prefix="dqnrobot-") as tmp:
+        rdir = Path(tmp) / job.method / f"seed-{job.seed}"
+        _write_files(rdir, files, _FINAL_ORDER)
+
+        def progress(d: dict[str, Any]) -> None:
+            if d["event"] == "test":
+                # Through the object store, not the queue actor: a checkpoint holds the replay
+                # memory (about 170 MB at the paper's size).
+                q.put(("files", job.key, ray.put(_read_files(rdir, _SYNC_ORDER))))
+            q.put(("progress", job.key, d))
+
+        try:
+            train_seed(job.config, job.seed, rdir, progress, method=job.method, protocol=protocol)
+        except DqnRobotError as e:
+            # Name the driver's run folder, not this temporary copy, and the node it failed on.
+            why = str(e).replace(str(rdir), str(job.run_dir))
+            node = ray.get_runtime_context().get_node_id()[:8]
+            return {"error": f"{why} (on Ray node {node})"}
+        return {"files": _read_files(rdir, _FINAL_ORDER)}
+
+
+def _ray_failure(e: BaseException) -> tuple[str, bool]:
+    """(one line for an exception from a Ray task's result, whether its process or node was
+    lost, so that sending the run out again may succeed)."""
+    import ray.exceptions as rex
+
+    if isinstance(e, rex.RayTaskError):  # the run's own code raised (not a DqnRobotError)
+        cause = e.cause if isinstance(e.cause, BaseException) else e
+        text = str(cause).strip().splitlines()
+        return f"{type(cause).__name__}: {text[-1] if text else ''}".rstrip(": "), False
+    text = str(e).strip().splitlines()
+    # Ray's first line goes on about what to look at next: its first sentence says what happened.
+    why = f"{type(e).__name__}: {text[0].split('. ')[0] if text else ''}".rstrip(": .")
+    lost = isinstance(e, rex.RayError) and not isinstance(e, rex.TaskCancelledError)
+    return why, lost
+
+
+def run(
+    todo: list[Job],
+    protocol: str | None,
+    address: str | None,
+    jobs: int | None,
+    progress: bool,
+) -> dict[str, str]:
+    """Train the jobs as Ray tasks, ``jobs`` at a time over the cluster (default: all at once).
+
+    Args:
+        todo: the runs to train (at least one).
+        protocol: the protocol overlay the runs were configured with, or None.
+        address: the cluster's address for ``ray.init`` (None: a local one, or the one this
+            process is already connected to).
+        jobs: runs at a time, or None.
+        progress: draw a progress bar per run.
+
+    Returns:
+        {run key: why} of the runs that failed.
+
+    Raises:
+        DqnRobotError: the cluster lost the driver's own node.
+    """
+    import ray
+    import ray.exceptions
+    from ray.util.queue import Empty, Queue
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        # jobs at a time over the cluster's CPUs; by default every run at once.
+        threads = threads_per_job(min(jobs or len(todo), len(todo)), cpus=cpus)
+        # The queue lives on the driver's own node: a worker node that dies takes its runs with
+        # it (they are sent out again), never the driver's way of hearing from the others.
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        q = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": here})
+        task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
+        tries: dict[str, int] = {}
+        locks: list[store.RunLock] = []
+        failed: dict[str, str] = {}
+        bars = Bars(progress, todo)
+        try:
+            for job in todo:
+                # The driver holds the lock: the results live here, whichever node trains.
+                locks.append(store.RunLock(job.run_dir))
+                locks[-1].acquire()
+
+            def submit(job: Job) -> Any:
+                # The run's files as the driver holds them now: its last checkpoint received.
+                return task.remote(
+                    job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q
+                )
+
+            refs = {submit(job): job for job in todo}
+
+            by_key = {job.key: job for job in todo}
+
+            # The files a run sent after each test, oldest first, written once they have arrived:
+            # never waited for, so that files lost with a dead node hold nothing up.
+            pending: dict[str, list[Any]] = {}
+
+            def drain() -> None:
+                while True:
+                    try:
+                        kind, key, payload = q.get_nowait()
+                    except Empty:
+                        return
+                    except ray.exceptions.RayError as e:
+                        raise DqnRobotError(
+                            f"the Ray cluster lost the driver's own node "
+                            f"({type(e).__name__}); run the same command again to resume every "
+                            f"run from the last checkpoint received"
+                        ) from None
+                    if kind == "files":
+                        pending.setdefault(key, []).append(payload)
+                    else:
+                        bars.update(key, payload)
+
+            def write_arrived() -> None:
+                for key, fifo in pending.items():
+                    while fifo:
+                        arrived, _ = ray.wait(fifo[:1], timeout=0)
+                        if not arrived:
+                            break
+                        try:
+                            files = ray.get(fifo.pop(0), timeout=60)
+                        except Exception:  # its task ended and took the object along:
+                            continue  # its final result brings the same files
+                        _write_files(by_key[key].run_dir, files, _SYNC_ORDER)
+
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
+                drain()
+                write_arrived()
+                for ref in ready:
+                    job = refs.pop(ref)
+                    # Its result brings the run's latest files; what it sent before is done with
+                    # (and owned by a process that may be gone).
+                    pending.pop(job.key, None)
+                    try:
+                        result = ray.get(ref)
+                    except Exception as e:  # a crashed task or a lost node
+                        why, lost = _ray_failure(e)
+                        n = tries.get(job.key, 0)
+                        if lost and n < RAY_RETRIES:
+                            tries[job.key] = n + 1
+                            say(
+                                f"{job.key}: {why}; sent out again from the last checkpoint "
+                                f"received (retry {n + 1} of {RAY_RETRIES})"
+                            )
+                            refs[submit(job)] = job
+                            continue
+                        result = {"error": why}
+                    if "error" in result:
+                        failed[job.key] = result["error"]
+                        say(f"{job.key} failed: {result['error']}")
+                        continue
+                    _write_files(job.run_dir, result["files"], _FINAL_ORDER)
+                    if not progress:
+                        say(f"{job.key}: done")
+        finally:
+            bars.stop()
+            for lock in locks:
+                lock.release()
+        return failed
+    finally:
+        if started_here:
+            ray.shutdown()
