@@ -3,7 +3,8 @@
 ``RobotEnv`` gives the raw (30, 50, 3) RGB camera frame; ``make_env`` (and the registered ids
 ``dqnrobot/Figure8-v0``, ``dqnrobot/Concave-v0``) add gymnasium's TimeLimit, GrayscaleObservation
 and FrameStackObservation(2), the paper's state ``{phi_t, phi_{t-1}}`` as a (2, 30, 50) uint8
-array. ``snapshot``/``restore`` carry a whole (wrapped) env mid-episode through ``torch.save``.
+array. The top-down picture is drawn by :mod:`dqnrobot.world.topdown`; ``snapshot``/``restore``
+(:mod:`dqnrobot.env_state`) carry a whole (wrapped) env mid-episode through ``torch.save``.
 
 Reward (paper §4.3), checked in this order: -20 when the robot touched a wall during the action
 (a collision also ends the episode), else -10 when the action was "backward", else +10 when the
@@ -15,29 +16,21 @@ Sharing keys on the -20); backward wins over "far" so that reversing is never re
 from __future__ import annotations
 
 import math
-from collections import deque
 from pathlib import Path
 from typing import Any
 
-import cv2
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.wrappers import (
-    FrameStackObservation,
-    GrayscaleObservation,
-    OrderEnforcing,
-    TimeLimit,
-)
+from gymnasium.wrappers import FrameStackObservation, GrayscaleObservation, TimeLimit
 
 from dqnrobot.actions import BACKWARD, NUM_ACTIONS
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, Camera, MountGeometry
 from dqnrobot.world.physics import Physics, RobotSpec, wrap_angle
 from dqnrobot.world.sensors import read_sensors
-from dqnrobot.world.track import FLOOR_GRAY, Track, load_track
-
-Pose = tuple[float, float, float]
+from dqnrobot.world.topdown import course_picture, draw_robot
+from dqnrobot.world.track import FLOOR_GRAY, Pose, Track, load_track
 
 REWARD_FAR = 10.0
 REWARD_BACKWARD = -10.0
@@ -53,18 +46,12 @@ RECOVER_MAX_STEPS = 20
 #: ... or until a backward action brings it less than this much closer (m); then it is placed on
 #: the nearest center-line point.
 RECOVER_MIN_GAIN = 0.001
-#: Top-down render size (pixels) of the longer arena side.
-RENDER_SIZE = 400
 
 #: After a collision the robot faces one of the two road directions ("road") or any ("random").
 RESTART_HEADINGS = ("road", "random")
 
 _START_KINDS = ("train", "test", "recover")
 _OPTION_KEYS = ("start", "index", "pose")
-#: The trail and robot colours of the top-down picture (RGB).
-_TRAIL_RGB = (230, 60, 40)
-_ROBOT_RGB = (30, 60, 210)
-_MARK_RGB = (255, 255, 255)
 
 
 class RobotEnv(gym.Env):
@@ -371,71 +358,7 @@ def _rng_from_plain(state: dict[str, Any]) -> dict[str, Any]:
     return back(state)
 
 
-# --- pictures ---------------------------------------------------------------------------------
-
-
-def picture_scale(track: Track, size: int = RENDER_SIZE) -> float:
-    """Pixels per metre of the top-down picture whose longer side is ``size`` pixels.
-
-    Args:
-        track: the course.
-        size: pixels of the longer arena side.
-    """
-    return size / max(track.arena)
-
-
-def course_picture(track: Track, size: int = RENDER_SIZE) -> np.ndarray:
-    """Top-down RGB picture of a course (y up): gray floor, white center line, black walls.
-
-    Args:
-        track: the course.
-        size: pixels of the longer arena side.
-    """
-    s = picture_scale(track, size)
-    w, h = round(track.arena[0] * s), round(track.arena[1] * s)
-    img = cv2.resize(np.ascontiguousarray(track.floor[::-1]), (w, h), interpolation=cv2.INTER_AREA)
-    pts = _to_px(track.walls.reshape(-1, 2), track, s).reshape(-1, 2, 2)
-    cv2.polylines(img, list(pts), False, (0, 0, 0), max(1, round(0.01 * s)), cv2.LINE_AA, 4)
-    return img
-
-
-def _to_px(xy: np.ndarray, track: Track, s: float) -> np.ndarray:
-    """World (x, y) -> cv2 fixed-point pixel coordinates (4 fractional bits) of the picture."""
-    height = track.arena[1] * s
-    px = np.empty_like(np.asarray(xy, dtype=np.float64))
-    px[..., 0] = xy[..., 0] * s
-    px[..., 1] = height - xy[..., 1] * s
-    return np.round(px * 16).astype(np.int32)
-
-
-def draw_robot(
-    img: np.ndarray,
-    track: Track,
-    pose: Pose,
-    trail: list[tuple[float, float]] | None = None,
-    radius: float = 0.08,
-) -> None:
-    """Draw the trail, the robot's blue disc and a heading mark onto a course picture, in place.
-
-    Args:
-        img: a picture from :func:`course_picture` of the same course.
-        track: the course.
-        pose: (x, y, heading) of the robot.
-        trail: the centre's earlier positions, oldest first.
-        radius: body radius (m).
-    """
-    s = img.shape[0] / track.arena[1]
-    if trail is not None and len(trail) > 1:
-        pts = _to_px(np.asarray(trail), track, s)
-        cv2.polylines(img, [pts], False, _TRAIL_RGB, max(1, round(0.008 * s)), cv2.LINE_AA, 4)
-    x, y, h = pose
-    c = _to_px(np.array([[x, y]]), track, s)[0]
-    tip = _to_px(np.array([[x + radius * math.cos(h), y + radius * math.sin(h)]]), track, s)[0]
-    cv2.circle(img, tuple(c), round(radius * s * 16), _ROBOT_RGB, -1, cv2.LINE_AA, 4)
-    cv2.line(img, tuple(c), tuple(tip), _MARK_RGB, max(1, round(0.015 * s)), cv2.LINE_AA, 4)
-
-
-# --- the paper's state, snapshots ------------------------------------------------------------
+# --- the paper's state ---------------------------------------------------------------------
 
 
 def make_env(
@@ -469,70 +392,3 @@ def make_env(
 def _paper_wrappers(env: gym.Env) -> gym.Env:
     env = GrayscaleObservation(env, keep_dim=False)
     return FrameStackObservation(env, stack_size=2)
-
-
-def _chain(env: gym.Env) -> list[gym.Env]:
-    out = [env]
-    while isinstance(out[-1], gym.Wrapper):
-        out.append(out[-1].env)
-    if not isinstance(out[-1], RobotEnv):
-        raise DqnRobotError(f"not a dqnrobot env: the innermost env is {type(out[-1]).__name__}")
-    return out
-
-
-def snapshot(env: gym.Env) -> dict[str, Any]:
-    """The whole state of a (wrapped) RobotEnv mid-episode, as plain Python values.
-
-    Holds the body's pose and velocities, the step counters of RobotEnv and TimeLimit, the
-    frame-stack contents, the trail and the RNG state; ``torch.save`` +
-    ``torch.load(weights_only=True)`` round-trip it.
-
-    Args:
-        env: a RobotEnv or any gymnasium wrapper chain around one (``make_env``, ``gym.make``).
-    """
-    layers = []
-    for e in _chain(env):
-        state: dict[str, Any] = {"type": type(e).__name__}
-        if isinstance(e, RobotEnv):
-            state["env"] = e.get_state()
-        elif isinstance(e, TimeLimit):
-            state["elapsed_steps"] = e._elapsed_steps
-        elif isinstance(e, FrameStackObservation):
-            state["frames"] = [np.asarray(f).tolist() for f in e.obs_queue]
-        elif isinstance(e, OrderEnforcing):
-            state["has_reset"] = e._has_reset
-        layers.append(state)
-    return {"kind": "dqnrobot-env", "version": 1, "layers": layers}
-
-
-def restore(env: gym.Env, state: dict[str, Any]) -> None:
-    """Put a snapshot into an env built the same way; the next steps then repeat the original's.
-
-    Args:
-        env: an env with the same wrapper chain as the one the snapshot came from.
-        state: a dict from :func:`snapshot`.
-
-    Raises:
-        DqnRobotError: the snapshot is not one, or its wrapper chain differs from ``env``'s.
-    """
-    if not isinstance(state, dict) or state.get("kind") != "dqnrobot-env":
-        raise DqnRobotError("not an env snapshot (made by dqnrobot.env.snapshot)")
-    chain = _chain(env)
-    layers = state["layers"]
-    have = [type(e).__name__ for e in chain]
-    want = [layer["type"] for layer in layers]
-    if have != want:
-        raise DqnRobotError(f"snapshot wrappers {want} do not match the env's {have}")
-    for e, layer in zip(chain, layers, strict=True):
-        if isinstance(e, RobotEnv):
-            e.set_state(layer["env"])
-        elif isinstance(e, TimeLimit):
-            e._elapsed_steps = layer["elapsed_steps"]
-        elif isinstance(e, FrameStackObservation):
-            space = e.env.observation_space
-            frames = [
-                np.asarray(f, dtype=space.dtype).reshape(space.shape) for f in layer["frames"]
-            ]
-            e.obs_queue = deque(frames, maxlen=e.stack_size)
-        elif isinstance(e, OrderEnforcing):
-            e._has_reset = layer["has_reset"]

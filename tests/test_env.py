@@ -14,14 +14,8 @@ from gymnasium.utils.env_checker import check_env
 
 import dqnrobot  # noqa: F401  (registers the ids)
 from dqnrobot.actions import BACKWARD, FORWARD, TURN_LEFT
-from dqnrobot.env import (
-    FAR_DISTANCE,
-    RECOVER_TOLERANCE,
-    RobotEnv,
-    make_env,
-    restore,
-    snapshot,
-)
+from dqnrobot.env import FAR_DISTANCE, RECOVER_TOLERANCE, RobotEnv, make_env
+from dqnrobot.env_state import restore, snapshot
 from dqnrobot.errors import DqnRobotError
 
 

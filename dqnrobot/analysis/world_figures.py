@@ -13,8 +13,8 @@ matplotlib.use("Agg")  # files only; never open a window
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dqnrobot.env import course_picture, draw_robot  # noqa: E402
 from dqnrobot.world.camera import Camera  # noqa: E402
+from dqnrobot.world.topdown import course_picture, draw_robot  # noqa: E402
 from dqnrobot.world.track import Track, load_track  # noqa: E402
 
 #: Sample poses of the camera sheet: (course, x, y, heading in degrees, caption).

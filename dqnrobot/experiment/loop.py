@@ -94,7 +94,7 @@ def train_seed(
     from dqnrobot.agent.learner import DQNLearner
     from dqnrobot.agent.replay import ReplayMemory
     from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
-    from dqnrobot.env import restore, snapshot
+    from dqnrobot.env_state import restore, snapshot
     from dqnrobot.errors import DqnRobotError
     from dqnrobot.world.reversal import starts_needing_reversal
     from dqnrobot.world.track import load_track
