@@ -88,10 +88,8 @@ def _save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
 
 
 def _load_track(name: str) -> Any:
-    try:
-        from dqnrobot.world.track import load_track
-    except ImportError as e:  # the world package is not there (yet): the course cannot be drawn
-        raise _Skip(f"the course module dqnrobot.world.track is unavailable ({e})") from None
+    from dqnrobot.world.track import load_track
+
     return load_track(name)
 
 
@@ -199,10 +197,8 @@ def _training_episode(
 
 def plot_camera(results: Path, runs: list[Run]) -> list[Path]:
     """Fig. 6: sample camera images of both mounts (drawn by world_figures.write_camera_sheet)."""
-    try:
-        from dqnrobot.analysis.world_figures import write_camera_sheet
-    except ImportError as e:
-        raise _Skip(f"dqnrobot.analysis.world_figures is unavailable ({e})") from None
+    from dqnrobot.analysis.world_figures import write_camera_sheet
+
     out = results / "figures"
     out.mkdir(parents=True, exist_ok=True)
     return [Path(write_camera_sheet(out / f"fig6_camera.{ext}")) for ext in ("png", "pdf")]
@@ -573,11 +569,8 @@ def plot_q_values(results: Path, runs: list[Run]) -> list[Path]:
     for j, (name, idx) in enumerate(chosen.items()):
         r = rows.loc[idx]
         ax_img = fig.add_subplot(gs[0, j])
-        try:
-            img = _camera_image(run, tracks[r["track"]], r["x"], r["y"], r["heading"])
-            ax_img.imshow(img, interpolation="nearest")
-        except ImportError:
-            ax_img.text(0.5, 0.5, "camera module\nunavailable", ha="center", va="center")
+        img = _camera_image(run, tracks[r["track"]], r["x"], r["y"], r["heading"])
+        ax_img.imshow(img, interpolation="nearest")
         ax_img.set_xticks([])
         ax_img.set_yticks([])
         ax_img.set_title(f"{name}\n{track_stem(r['track'])}, t = {int(r['t'])}", fontsize=9)
