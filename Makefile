@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH := torch==2.13.0
 
-.PHONY: install test lint format bench reproduce reproduce-quick
+.PHONY: install test lint format bench reproduce reproduce-quick studies
 
 install: $(STAMP)
 
@@ -51,6 +51,10 @@ reproduce-quick: install
 	$(RUN) evaluate method-d --track concave --results results/quick
 	$(RUN) plot --results results/quick
 	$(RUN) report --results results/quick
+
+# Issue 14's studies (sensitivity, camera, restart), one seed of every cell first; resumable.
+studies: install
+	scripts/studies.sh
 
 bench: install
 	$(RUN) bench env
