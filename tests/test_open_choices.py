@@ -75,16 +75,23 @@ def test_far_distance_moves_the_plus_ten() -> None:
     assert rewards == {0.12: 10.0, 0.25: 0.0}
 
 
-def test_random_restart_heading_is_any_direction() -> None:
-    env = RobotEnv(restart_heading="random")
-    offsets = []
-    for seed in range(8):
+def _poses_after_recovery(env: RobotEnv, seeds: int) -> list[tuple[float, float, float]]:
+    """Drive into the wall once per seed, then restart: the pose each recovery restarts from."""
+    poses = []
+    for seed in range(seeds):
         env.reset(seed=seed, options={"pose": (2.05, 1.5, -0.4)})
         term = False
         while not term:
             _, _, term, _, info = env.step(FORWARD)
         _, info = env.reset(options={"start": "recover"})
-        x, y, h = info["pose"]
+        poses.append(info["pose"])
+    return poses
+
+
+def test_random_restart_heading_is_any_direction() -> None:
+    env = RobotEnv(restart_heading="random")
+    offsets = []
+    for x, y, h in _poses_after_recovery(env, 8):
         _, _, tangent, _ = env.track.nearest(x, y)
         offsets.append(abs(math.sin(h - tangent)))
     # "road" gives sin = 0 every time; a uniform heading almost never does
@@ -93,14 +100,7 @@ def test_random_restart_heading_is_any_direction() -> None:
 
 def test_four_restart_headings_are_the_training_starts_directions() -> None:
     env = RobotEnv(restart_heading="four")
-    headings = set()
-    for seed in range(12):
-        env.reset(seed=seed, options={"pose": (2.05, 1.5, -0.4)})
-        term = False
-        while not term:
-            _, _, term, _, info = env.step(FORWARD)
-        _, info = env.reset(options={"start": "recover"})
-        headings.add(round(math.degrees(info["pose"][2])) % 360)
+    headings = {round(math.degrees(h)) % 360 for _, _, h in _poses_after_recovery(env, 12)}
     # up/down/left/right only, and more than the two a road direction gives
     assert headings <= {0, 90, 180, 270} and len(headings) >= 3
 
