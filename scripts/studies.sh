@@ -7,17 +7,25 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 D=${DQNROBOT:-.venv/bin/dqnrobot}
 R=results/studies
-# restart-road is the sensitivity cell gamma-0.9_terminal-yes_rmsprop-ours's (b) and (c), config
-# for config (both are the defaults with num_tests = 20): copied, not trained twice.
+# Two cells are the sensitivity cell gamma-0.9_terminal-yes_rmsprop-ours config for config (the
+# defaults with num_tests = 20): camera-ours_line-on's (a) and (b) and restart-road's (b) and (c).
+# Their finished runs are copied, not trained twice (seed 0 of camera-ours_line-on, trained before
+# this copy existed, gave the same files as the sensitivity cell's).
 BASE=$R/sensitivity/gamma-0.9_terminal-yes_rmsprop-ours
-for s in 0 1 2; do
-  "$D" study sensitivity --seed "$s" --jobs "${JOBS:-2}" --no-progress
-  "$D" study camera --seed "$s" --jobs "${JOBS:-2}" --no-progress
-  for m in method-b method-c; do
-    if [ -f "$BASE/$m/seed-$s/DONE" ] && [ ! -e "$R/restart/restart-road/$m/seed-$s" ]; then
-      mkdir -p "$R/restart/restart-road/$m"
-      cp -r "$BASE/$m/seed-$s" "$R/restart/restart-road/$m/"
+copy() {  # copy <seed> <destination cell> <method>...: the finished base runs not there yet
+  local seed=$1 cell=$2
+  shift 2
+  for m in "$@"; do
+    if [ -f "$BASE/$m/seed-$seed/DONE" ] && [ ! -e "$cell/$m/seed-$seed" ]; then
+      mkdir -p "$cell/$m"
+      cp -r "$BASE/$m/seed-$seed" "$cell/$m/"
     fi
   done
+}
+for s in 0 1 2; do
+  "$D" study sensitivity --seed "$s" --jobs "${JOBS:-2}" --no-progress
+  copy "$s" "$R/camera/camera-ours_line-on" method-a method-b
+  "$D" study camera --seed "$s" --jobs "${JOBS:-2}" --no-progress
+  copy "$s" "$R/restart/restart-road" method-b method-c
   "$D" study restart --seed "$s" --jobs "${JOBS:-2}" --no-progress
 done
