@@ -164,21 +164,18 @@ def has_probe(runs: list[Run]) -> bool:
 def load_probe(runs: list[Run]) -> pd.DataFrame:
     """All probe.csv rows with ``method``, ``seed``, ``test_number`` (as in :func:`load_evals`)
     and ``needs_reversal`` (the start is one that only reversing survives on the run's course)."""
-    frames = []
-    for run in runs:
-        path = run.file(PROBE_CSV)
-        if not path.is_file():
-            continue
-        df = read_csv(path, PROBE_COLUMNS)
-        df.insert(0, "seed", run.seed)
-        df.insert(0, "method", run.method)
-        rev = reversal_starts(str(run.config.get("track", "figure8")))
-        df["needs_reversal"] = df["start_index"].isin(rev)
-        frames.append(df)
-    cols = ["method", "seed", *PROBE_COLUMNS, "needs_reversal", "test_number"]
-    if not frames:
-        return pd.DataFrame(columns=cols)
-    df = pd.concat(frames, ignore_index=True)
+    df = _load_per_run(runs, PROBE_CSV, PROBE_COLUMNS)
+    probed = set(zip(df["method"], df["seed"], strict=True))
+    rev = {
+        (r.method, r.seed): set(reversal_starts(str(r.config.get("track", "figure8"))))
+        for r in runs
+        if (r.method, r.seed) in probed
+    }
+    keys = zip(df["method"], df["seed"], df["start_index"], strict=True)
+    df["needs_reversal"] = [s in rev[(m, k)] for m, k, s in keys]
+    if df.empty:
+        df["test_number"] = pd.Series(dtype=int)
+        return df
     df["test_number"] = df.groupby(["method", "seed"])["test"].rank(method="dense").astype(int)
     return df
 
