@@ -3,10 +3,13 @@
 # then seed 1, then seed 2, so a partial study is a whole grid. Finished runs (committed ones
 # included) are skipped. After runs finish: dqnrobot publish results/studies/<name>, then
 # dqnrobot report --study <name>, then git add $(dqnrobot publish results/studies/<name> --files).
+# To keep editing a checkout while the runs go, run the script of a frozen one (git worktree add
+# --detach ../runner HEAD; make install there) into this checkout's results:
+#   DQNROBOT=../runner/.venv/bin/dqnrobot RESULTS=$PWD/results/studies bash ../runner/scripts/studies.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D=${DQNROBOT:-.venv/bin/dqnrobot}
-R=results/studies
+R=${RESULTS:-results/studies}
 # Two cells are the sensitivity cell gamma-0.9_terminal-yes_rmsprop-ours config for config (the
 # defaults with num_tests = 20): camera-ours_line-on's (a) and (b) and restart-road's (b) and (c).
 # Their finished runs are copied, not trained twice (seed 0 of camera-ours_line-on, trained before
@@ -23,9 +26,9 @@ copy() {  # copy <seed> <destination cell> <method>...: the finished base runs n
   done
 }
 for s in 0 1 2; do
-  "$D" study sensitivity --seed "$s" --jobs "${JOBS:-2}" --no-progress
+  "$D" study sensitivity --out "$R/sensitivity" --seed "$s" --jobs "${JOBS:-2}" --no-progress
   copy "$s" "$R/camera/camera-ours_line-on" method-a method-b
-  "$D" study camera --seed "$s" --jobs "${JOBS:-2}" --no-progress
+  "$D" study camera --out "$R/camera" --seed "$s" --jobs "${JOBS:-2}" --no-progress
   copy "$s" "$R/restart/restart-road" method-b method-c
-  "$D" study restart --seed "$s" --jobs "${JOBS:-2}" --no-progress
+  "$D" study restart --out "$R/restart" --seed "$s" --jobs "${JOBS:-2}" --no-progress
 done
