@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from protocols import CLI, as_sets, tiny
 from typer.testing import CliRunner
 
 from dqnrobot import layout
@@ -27,18 +28,8 @@ from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
 
 # 4 tests: checkpoints at steps 250, 300, 350, 400 (the protocol of tests/test_resume.py).
-TINY = [
-    "warmup_steps=200",
-    "test_interval=50",
-    "num_tests=4",
-    "target_update_interval=50",
-    "replay_capacity=2000",
-    "test_max_steps=50",
-    "batch_size=8",
-    "train_max_steps=100",
-]
-SETS = [a for s in TINY for a in ("--set", s)]
-CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
+TINY = tiny(num_tests=4)
+SETS = as_sets(TINY)
 
 
 def _env() -> dict[str, str]:

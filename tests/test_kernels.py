@@ -419,7 +419,13 @@ def test_a_kernel_that_differs_is_named_once_and_left_out(monkeypatch) -> None:
     assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
 
 
-def test_the_build_name_carries_the_torch_version() -> None:
+def test_the_build_name_carries_the_torch_version_and_its_place(monkeypatch) -> None:
     import re
 
-    assert re.sub(r"\W", "_", torch.__version__) in kernels.build_name()
+    name = kernels.build_name()
+    assert re.sub(r"\W", "_", torch.__version__) in name
+    assert kernels.build_name() == name  # the same installation: the same build folder
+    # another venv's torch of the same version builds in a folder of its own
+    monkeypatch.setattr(torch, "__file__", "/elsewhere/site-packages/torch/__init__.py")
+    other = kernels.build_name()
+    assert other != name and other.rsplit("_", 1)[0] == name.rsplit("_", 1)[0]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from protocols import as_sets, tiny
 from typer.testing import CliRunner
 
 from dqnrobot.cli import app
@@ -17,17 +18,10 @@ from dqnrobot.experiment import store
 from dqnrobot.experiment.loop import run_test, train_seed
 
 # 200 warm-up steps, then 3 tests 50 steps apart: 350 steps and 150 minibatch updates.
-TINY = [
-    "warmup_steps=200",
-    "test_interval=50",
-    "num_tests=3",
-    "target_update_interval=50",
-    "replay_capacity=2000",
-    "test_max_steps=50",
-    "probe_starts=false",  # the probe has tests of its own (test_probe.py); here it only costs
-    "batch_size=8",
-    "train_max_steps=100",
-]
+TINY = tiny(
+    num_tests=3,
+    probe_starts=False,  # the probe has tests of its own (test_probe.py); here it only costs
+)
 
 
 def rows(path: Path, drop: tuple[str, ...] = ("wall_time",)) -> list[dict[str, str]]:
@@ -160,7 +154,7 @@ def test_same_seed_gives_identical_files_and_another_seed_does_not(
                 "--out",
                 str(tmp_path),
                 "--no-progress",
-                *sum((["--set", s] for s in TINY), []),
+                *as_sets(TINY),
             ],
         )
         assert r.exit_code == 0, r.stderr

@@ -9,22 +9,21 @@ from pathlib import Path
 
 import pytest
 import torch
+from protocols import as_sets, tiny
 from typer.testing import CliRunner
 
 from dqnrobot import layout
 from dqnrobot.cli import app
 
 # 200 warm-up steps, then 2 tests 100 steps apart (with a target sync on each).
-TINY = [
-    "warmup_steps=200",
-    "test_interval=100",
-    "num_tests=2",
-    "target_update_interval=100",
-    "replay_capacity=2000",
-    "test_max_steps=40",
-    "batch_size=8",
-    "ps_until_test=1",  # only method-f turns Profit Sharing on, so only it switches it off
-]
+TINY = tiny(
+    test_interval=100,
+    num_tests=2,
+    target_update_interval=100,
+    test_max_steps=40,
+    train_max_steps=None,
+    ps_until_test=1,  # only method-f turns Profit Sharing on, so only it switches it off
+)
 
 
 def _header(path: Path) -> tuple[str, ...]:
@@ -48,8 +47,7 @@ def test_every_method_runs_and_writes_the_layout(
     method: str, switches: dict, tmp_path: Path
 ) -> None:
     args = ["run", method, "--seed", "0", "--out", str(tmp_path), "--no-progress"]
-    for item in TINY:
-        args += ["--set", item]
+    args += as_sets(TINY)
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
 

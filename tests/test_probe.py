@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from protocols import tiny
 from test_report import METHODS, NUM_TESTS, build_good, write_run
 
 from dqnrobot import layout
@@ -25,16 +26,15 @@ from dqnrobot.world.reversal import starts_needing_reversal, survives_without_re
 from dqnrobot.world.track import load_track
 
 # 64 warm-up steps, then 2 tests 32 steps apart; test runs of at most 15 steps.
-TINY = [
-    "warmup_steps=64",
-    "test_interval=32",
-    "num_tests=2",
-    "target_update_interval=32",
-    "replay_capacity=500",
-    "test_max_steps=15",
-    "batch_size=8",
-    "train_max_steps=60",
-]
+TINY = tiny(
+    warmup_steps=64,
+    test_interval=32,
+    num_tests=2,
+    target_update_interval=32,
+    replay_capacity=500,
+    test_max_steps=15,
+    train_max_steps=60,
+)
 
 
 def _rows(path: Path) -> list[dict[str, str]]:

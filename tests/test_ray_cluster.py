@@ -25,24 +25,15 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from protocols import CLI, as_sets, tiny
 from test_cli_errors import RING  # a valid course, put where only the driver can read it
 
 from dqnrobot.experiment import store
 
 pytest.importorskip("ray")
 
-TINY = [
-    "warmup_steps=200",
-    "test_interval=50",
-    "num_tests=3",
-    "target_update_interval=50",
-    "replay_capacity=2000",
-    "test_max_steps=50",
-    "batch_size=8",
-    "train_max_steps=100",
-]
-SETS = [a for s in TINY for a in ("--set", s)]
-CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
+TINY = tiny(num_tests=3)
+SETS = as_sets(TINY)
 HOST = Path(__file__).with_name("ray_cluster_host.py")
 
 

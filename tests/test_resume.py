@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from protocols import CLI, as_sets, tiny
 from typer.testing import CliRunner
 
 from dqnrobot import layout
@@ -24,18 +25,8 @@ from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
 
 # 4 tests: the first checkpoint comes at step 250, then 150 more steps to kill in.
-TINY = [
-    "warmup_steps=200",
-    "test_interval=50",
-    "num_tests=4",
-    "target_update_interval=50",
-    "replay_capacity=2000",
-    "test_max_steps=50",
-    "batch_size=8",
-    "train_max_steps=100",
-]
-SETS = [a for s in TINY for a in ("--set", s)]
-CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
+TINY = tiny(num_tests=4)
+SETS = as_sets(TINY)
 
 
 def _run_method_d(out: Path, *extra: str):

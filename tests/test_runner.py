@@ -6,6 +6,7 @@ import csv
 from pathlib import Path
 
 import pytest
+from protocols import tiny
 
 from dqnrobot import layout
 from dqnrobot.config import load_config
@@ -14,17 +15,10 @@ from dqnrobot.experiment import store
 from dqnrobot.experiment.backends.base import Bars, Job, threads_per_job
 from dqnrobot.experiment.runner import run_methods
 
-TINY = [
-    "warmup_steps=200",
-    "test_interval=50",
-    "num_tests=2",
-    "target_update_interval=50",
-    "replay_capacity=2000",
-    "test_max_steps=50",
-    "probe_starts=false",  # the probe has tests of its own (test_probe.py); here it only costs
-    "batch_size=8",
-    "train_max_steps=100",
-]
+TINY = tiny(
+    num_tests=2,
+    probe_starts=False,  # the probe has tests of its own (test_probe.py); here it only costs
+)
 
 
 def _evals(rdir: Path) -> list[dict[str, str]]:

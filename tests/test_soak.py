@@ -16,34 +16,29 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import torch
+from protocols import CLI, as_sets, tiny
 
 METHODS = ["method-a", "method-b", "method-c", "method-d"]
 SEEDS = 2  # 4 methods x 2 seeds = 8 runs
-TINY = [
-    "warmup_steps=100",
-    "test_interval=50",
-    "num_tests=6",
-    "target_update_interval=50",
-    "replay_capacity=1000",
-    "test_max_steps=40",
-    "batch_size=8",
-    "train_max_steps=100",
+TINY = tiny(
+    warmup_steps=100,
+    num_tests=6,
+    replay_capacity=1000,
+    test_max_steps=40,
     # the probe's episodes sit between a test's rows and its checkpoint: without them the kills,
     # timed from the first write, land around checkpoints (test_resume.py resumes the probe)
-    "probe_starts=false",
-]
+    probe_starts=False,
+)
 KILLS = 20
-CLI = [sys.executable, "-c", "from dqnrobot.cli import main; main()"]
 
 
 def _cmd(out: Path) -> list[str]:
-    sets = [a for s in TINY for a in ("--set", s)]
+    sets = as_sets(TINY)
     return [*CLI, "run", *METHODS, "--seeds", str(SEEDS), "--jobs", "2", "--out", str(out)] + [
         "--no-progress",
         *sets,

@@ -91,8 +91,11 @@ def build_name() -> str:
     """The extension's name: the CPU's instruction sets (``-march=native`` code runs only on CPUs
     that have the builder's, so a cache shared between machines never hands over a wrong
     binary), the sources' digest (a changed source gets a new name, so the "compiling" notice
-    shows for it too) and the torch version (the kernels link against torch's ABI, and their
-    bits are checked against its operators)."""
+    shows for it too), the torch version (the kernels link against torch's ABI, and their
+    bits are checked against its operators) and where that torch is installed: the build file
+    names the installation's include folders, so two venvs of the same torch sharing one build
+    folder would each rewrite the other's, and ninja would then rebuild (~40 s) in every process
+    of the other venv (seen: a checkout's test run and a study run from another checkout)."""
     flags = platform.machine()
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -104,7 +107,8 @@ def build_name() -> str:
     for src in [*_SOURCES, _CSRC / "amx.h"]:  # torch does not see a changed header
         digest.update(src.read_bytes())
     version = re.sub(r"\W", "_", torch.__version__)
-    return f"dqnrobot_fast_path_{cpu}_{digest.hexdigest()[:8]}_torch{version}"
+    place = hashlib.sha1(str(Path(torch.__file__).resolve().parent).encode()).hexdigest()[:6]
+    return f"dqnrobot_fast_path_{cpu}_{digest.hexdigest()[:8]}_torch{version}_{place}"
 
 
 def _ensure_ninja_on_path() -> None:
