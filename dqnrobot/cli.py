@@ -175,6 +175,7 @@ def publish(
         else:
             typer.echo(
                 f"{folder}: {len(done.runs)} finished runs published, "
+                f"{len(done.links)} linked to a run elsewhere, "
                 f"{len(done.unfinished)} unfinished left as they are"
             )
 

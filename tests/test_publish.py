@@ -24,6 +24,15 @@ from dqnrobot.experiment.loop import train_seed
 from dqnrobot.experiment.publish import publish
 
 SETS = [a for s in TINY for a in ("--set", s)]
+_PUBLISHED = (
+    "config.json",
+    "evals.csv",
+    "target.pt",
+    "DONE",
+    "train.csv.xz",
+    "trajectories.csv.xz",
+    "probe.csv.xz",
+)
 
 
 def _cli(*args: str) -> str:
@@ -137,6 +146,35 @@ def test_a_published_run_is_skipped_as_finished_and_evaluates_the_same(
     # The new plain trajectories replace the published twin: one copy, the new one.
     assert (out / "method-c" / "eval-figure8-trajectories.csv").is_file()
     assert not (out / "method-c" / "eval-figure8-trajectories.csv.xz").exists()
+
+
+def test_a_linked_run_is_published_where_it_lives_skipped_and_moved_aside_alone(
+    trained: Path, tmp_path: Path
+) -> None:
+    # A study cell whose run is another cell's, config for config (scripts/studies.sh).
+    shutil.copytree(trained, tmp_path / "base")
+    run = tmp_path / "base" / "method-c" / "seed-0"
+    link = tmp_path / "cell" / "method-c" / "seed-0"
+    link.parent.mkdir(parents=True)
+    link.symlink_to(Path("..", "..", "base", "method-c", "seed-0"))
+    done = publish(tmp_path / "cell")
+    assert done.links == [link] and done.runs == [] and done.unfinished == []
+    assert (run / "train.csv.xz").is_file() and not (run / "train.csv").exists()
+    # git adds the link itself and the run's files where they live, never a path through it
+    assert done.files[0] == link
+    assert set(done.files[1:]) == {run / n for n in _PUBLISHED}
+    before = _digest(tmp_path / "base")
+    r = CliRunner().invoke(
+        app,
+        ["run", "method-c", "--seeds", "1", "--out", str(tmp_path / "cell"), "--no-progress"]
+        + SETS,
+    )
+    assert r.exit_code == 0, r.output
+    assert "seed 0: finished" in r.output and "skipped" in r.output
+    # --force moves the link aside, not the run it points at
+    moved = store.move_aside(link)
+    assert moved.is_symlink() and not link.exists()
+    assert _digest(tmp_path / "base") == before
 
 
 def test_unfinished_runs_are_left_alone_and_old_runs_get_their_target(

@@ -8,6 +8,7 @@ the same relative path, since the reports name the folder they were written from
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -41,10 +42,19 @@ def _tracked(folder: Path) -> list[Path]:
 
 
 def _copy_tracked(folder: Path, root: Path) -> Path:
+    """Copy what git tracks under ``folder`` to the same relative path under ``root``. A tracked
+    symbolic link (a study cell's seed folder that is another cell's run) stays a link, and the
+    run it points at comes along, as in a clone."""
     for rel in _tracked(folder):
         dest = root / rel
         dest.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(REPO / rel, dest)
+        if (REPO / rel).is_symlink():
+            dest.symlink_to(os.readlink(REPO / rel))
+            target = Path(os.path.normpath(rel.parent / os.readlink(REPO / rel)))
+            if not (root / target).exists():
+                _copy_tracked(target, root)
+        else:
+            shutil.copy2(REPO / rel, dest)
     return root / folder
 
 
@@ -106,7 +116,8 @@ def test_a_published_study_report_and_figures_regenerate(
 
 def test_all_published_results_fit_60_mb() -> None:
     tracked = _tracked(Path("results"))
-    total = sum((REPO / p).stat().st_size for p in tracked)
+    # lstat: a tracked link to another cell's run counts as the link, not as the run twice
+    total = sum((REPO / p).lstat().st_size for p in tracked)
     assert total <= 60e6, f"results/ holds {total / 1e6:.1f} MB of committed files"
     # none of what a resume needs: the replay memory and the float32 networks stay local
     assert not [p for p in tracked if p.name in ("checkpoint.pt", "model.pt")]

@@ -8,6 +8,10 @@ target network, bfloat16 weights only) and the per-step logs compressed (``train
 is compressed the same way. ``checkpoint.pt`` (the replay memory) stays where it is and is
 ignored by git. A published run still counts as finished for ``run`` and ``study``: they skip it.
 
+A seed folder may be a symbolic link to a finished run elsewhere: a study cell whose run is, config
+for config, another cell's (``scripts/studies.sh`` links it rather than training it twice). Git
+stores the link; the run is published where it lives, and both go in the list of files.
+
 Publishing is done in place and changes no number: each compressed file is read back and
 compared with the plain one before the plain one goes.
 """
@@ -15,6 +19,7 @@ compared with the plain one before the plain one goes.
 from __future__ import annotations
 
 import lzma
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,11 +41,13 @@ class Published:
     Attributes:
         runs: the finished run folders, now in published form.
         unfinished: run folders without DONE, left as they are.
+        links: seed folders that are links to a finished run elsewhere.
         files: every file a commit of the published runs needs.
     """
 
     runs: list[Path] = field(default_factory=list)
     unfinished: list[Path] = field(default_factory=list)
+    links: list[Path] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
 
 
@@ -97,6 +104,17 @@ def publish_run(rdir: Path) -> list[Path]:
     return [f for f in files if f.is_file()]
 
 
+def _seed_folders(results: Path) -> tuple[list[Path], list[Path]]:
+    """The run folders under ``results`` and, apart, the seed folders that are symbolic links
+    (not walked into: a linked run is published where it lives)."""
+    runs, links = [], []
+    found = [results] + [Path(root) / d for root, dirs, _ in os.walk(results) for d in dirs]
+    for path in found:  # os.walk's default: links to folders are listed, not followed
+        if _SEED_DIR.match(path.name) and (path / layout.CONFIG_JSON).is_file():
+            (links if path.is_symlink() else runs).append(path)
+    return sorted(runs), sorted(links)
+
+
 def publish(results: Path) -> Published:
     """Publish every finished run under ``results``: a results directory, a study's folder (its
     cells) or any folder above them. Unfinished runs are left alone and listed.
@@ -111,9 +129,15 @@ def publish(results: Path) -> Published:
     if not results.is_dir():
         raise DqnRobotError(f"results directory not found: {results}")
     out = Published()
-    run_dirs = sorted(
-        p.parent for p in results.rglob(layout.CONFIG_JSON) if _SEED_DIR.match(p.parent.name)
-    )
+    run_dirs, links = _seed_folders(results)
+    for link in links:
+        if not layout.is_done(link):
+            out.unfinished.append(link)
+            continue
+        # The link's own path (relative links stay relative), so that git can add both.
+        target = Path(os.path.normpath(link.parent / os.readlink(link)))
+        out.files += [link, *publish_run(target)]
+        out.links.append(link)
     for rdir in run_dirs:
         if not layout.is_done(rdir):
             out.unfinished.append(rdir)
@@ -131,4 +155,5 @@ def publish(results: Path) -> Published:
     # What the analysis wrote from them: REPORT.md, or a study's STUDY.md and its file.
     for pattern in ("README.md", "REPORT.md", "STUDY.md", "study.toml", "figures/*.png"):
         out.files += sorted(results.glob(pattern))
+    out.files = list(dict.fromkeys(out.files))  # a linked run may be under ``results`` too
     return out
