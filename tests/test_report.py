@@ -180,9 +180,10 @@ def write_eval(
     seeds: list[int],
     collided: Callable[[int, int], bool],
     turns: Callable[[int, int], tuple[int, int]],
-    qfn: QFn = q_follows_sensor,
+    qfn: QFn | dict[int, QFn] = q_follows_sensor,
 ) -> None:
-    """eval-<track>.csv and eval-<track>-trajectories.csv for 24 starts per seed."""
+    """eval-<track>.csv and eval-<track>-trajectories.csv for 24 starts per seed (``qfn``: one
+    Q-function for every seed, or one per seed)."""
     summary, traj = [], []
     for seed in seeds:
         rng = np.random.default_rng(1000 + seed)
@@ -202,7 +203,8 @@ def write_eval(
                     "right_turns": right,
                 }
             )
-            for r in trajectory_rows(n, hit, qfn, rng, start=11 * i, test=-1, start_index=i):
+            fn = qfn[seed] if isinstance(qfn, dict) else qfn
+            for r in trajectory_rows(n, hit, fn, rng, start=11 * i, test=-1, start_index=i):
                 traj.append({"seed": seed, **r})
     pd.DataFrame(summary).to_csv(root / method / f"eval-{track}.csv", index=False)
     pd.DataFrame(traj).to_csv(root / method / f"eval-{track}-trajectories.csv", index=False)
@@ -305,7 +307,7 @@ def build_noisy(root: Path) -> Path:
         [0, 1, 2],
         lambda s, i: s == 0 or (s == 2 and i % 2),
         lambda s, i: (1, 1) if s == 1 or (s == 2 and i % 2 == 0) else (0, 5),
-        qfn=q_random,
+        qfn=qfns,  # the seeds disagree on the course too, not only in the tests
     )
     return root
 

@@ -20,7 +20,7 @@ NOT_SUPPORTED = "not supported"
 INCONCLUSIVE = "inconclusive"
 
 #: Fewer seeds than this on either side and no verdict is possible.
-MIN_SEEDS = 2
+MIN_SEEDS = 3
 #: Confidence level of every interval.
 LEVEL = 0.95
 #: Bootstrap resamples; 9,999 keeps the percentile ends stable to about 1 % at 5 seeds.
