@@ -122,10 +122,11 @@ def test_several_methods_share_one_pool_and_are_checked_before_anything_is_writt
     trained = run_methods(
         ["method-a", "method-c"], [0, 1], jobs=2, out=tmp_path, overrides=TINY, progress=False
     )
-    assert sorted(str(p.relative_to(tmp_path)) for p in trained) == [
+    # queued seed by seed, so that a command cut short has both methods at the same seeds
+    assert [str(p.relative_to(tmp_path)) for p in trained] == [
         "method-a/seed-0",
-        "method-a/seed-1",
         "method-c/seed-0",
+        "method-a/seed-1",
         "method-c/seed-1",
     ]
     for rdir in trained:

@@ -147,6 +147,9 @@ def run_plans(
         more, more_aside = _prepare(plan, seeds, force)
         todo += more
         aside += more_aside
+    # Seed by seed (every method's seed 0 first, then seed 1, ...): a long command cut short
+    # leaves every method with the same seeds finished, a comparison rather than one method.
+    todo.sort(key=lambda job: job.seed)
     for rdir in aside:
         with store.RunLock(rdir):
             say(f"moved {rdir} aside to {store.move_aside(rdir)}")
