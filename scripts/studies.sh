@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 14's study runs, resumable across sessions: seed 0 of every cell of every study first,
+# Issue 14's study runs (sensitivity, camera, restart, era), resumable across sessions: seed 0 of every cell of every study first,
 # then seed 1, then seed 2, so a partial study is a whole grid. Finished runs (committed ones
 # included) are skipped. After runs finish: dqnrobot publish results/studies/<name>, then
 # dqnrobot report --study <name>, then git add $(dqnrobot publish results/studies/<name> --files).
@@ -33,4 +33,5 @@ for s in 0 1 2; do
   "$D" study camera --out "$R/camera" --seed "$s" --jobs "${JOBS:-2}" --no-progress
   link "$s" "$R/restart/restart-road" method-b method-c
   "$D" study restart --out "$R/restart" --seed "$s" --jobs "${JOBS:-2}" --no-progress
+  "$D" study era --out "$R/era" --seed "$s" --jobs "${JOBS:-2}" --no-progress
 done

@@ -14,9 +14,9 @@ import torch
 from dqnrobot.agent.network import QNetwork
 from dqnrobot.analysis.video import FRAME_HEIGHT, VIDEO_START, write_video
 from dqnrobot.config import load_config
-from dqnrobot.env import make_env
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import store
+from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.experiment.evaluate import (
     evaluate_method,
     load_target_network,
@@ -84,8 +84,10 @@ def test_evaluate_writes_one_row_per_seed_and_start(tmp_path: Path) -> None:
     assert (q.argmax(axis=1) == traj["action"].to_numpy()).all()
 
     # The logged Q-values are those of the stored target network on a fresh rollout.
-    net = load_target_network(tmp_path / "method-d" / "seed-3" / "target.pt")
-    env = make_env("concave", "body", max_steps=CAP)
+    run = tmp_path / "method-d" / "seed-3"
+    net = load_target_network(run / "target.pt")
+    # the run's own camera and rules (its config.json), on the other course
+    env = make_run_env(store.read_config_record(run)["config"], CAP, track="concave")
     with single_thread():
         ep = run_episode(env, net, 5)
     rows = traj[(traj["seed"] == 3) & (traj["start_index"] == 5)]
@@ -109,7 +111,8 @@ def test_video_has_one_frame_per_state(tmp_path: Path) -> None:
     assert path == run / "video-figure8.mp4"
     net = load_target_network(run / "target.pt")
     with single_thread():
-        steps = run_episode(make_env("figure8", "body", max_steps=8), net, VIDEO_START).steps
+        env = make_run_env(store.read_config_record(run)["config"], 8)
+        steps = run_episode(env, net, VIDEO_START).steps
     cap = cv2.VideoCapture(str(path))
     assert cap.isOpened()
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == steps + 1

@@ -102,14 +102,14 @@ def test_the_last_test_is_driven_by_the_saved_target_network(method_b_run) -> No
     """Replaying test 3 greedily with model.pt's target network reproduces its trajectory:
     the test runs on the target network, after the sync of the same step."""
     from dqnrobot.agent.learner import DQNLearner
-    from dqnrobot.env import make_env
+    from dqnrobot.experiment.envs import make_run_env
     from dqnrobot.experiment.loop import _test_reset_seed
 
     rdir, config, _ = method_b_run
     learner = DQNLearner(config, 0)
     learner.target.load_state_dict(torch.load(rdir / "model.pt", weights_only=True)["target"])
     last = [t for t in rows(rdir / "trajectories.csv") if t["test"] == "3"]
-    env = make_env(config.track, config.camera, max_steps=config.test_max_steps)
+    env = make_run_env(config, config.test_max_steps)
     total, steps, _, again = run_test(
         env, learner, int(last[0]["start_index"]), _test_reset_seed(0, 3)
     )

@@ -18,16 +18,23 @@ from dqnrobot.world.camera import BODY_RGB, mount_geometry
 from dqnrobot.world.physics import FORWARD, TURN_LEFT
 
 
-def test_defaults_are_todays_values() -> None:
+def test_defaults_are_the_decided_values() -> None:
+    # issue 14: where the paper is silent, its likely software (README, "Paper -> code")
     c = load_config("method-b")
-    assert (c.far_distance, c.collision_terminal, c.restart_heading) == (0.12, True, "road")
+    assert (c.far_distance, c.collision_terminal, c.restart_heading) == (0.12, True, "four")
     assert (c.center_line, c.camera_noise, c.actuator_noise) == (True, 0.0, 0.0)
-    assert (c.rmsprop_momentum, c.rmsprop_centered) == (0.0, False)
-    assert (c.probe_starts, c.reuse_measure) == (True, "test")
-    # the "ours" preset is exactly the camera the defaults describe
-    assert {k: getattr(c, k) for k in CAMERA_PRESETS["ours"]} == CAMERA_PRESETS["ours"]
+    assert (c.gamma, c.learning_rate, c.rmsprop_alpha, c.rmsprop_eps) == (0.99, 2.5e-4, 0.95, 0.01)
+    assert (c.rmsprop_momentum, c.rmsprop_centered) == (0.0, False)  # [15]'s plain RMSProp
+    assert (c.probe_starts, c.reuse_measure, c.loss) == (True, "test", "mse")
+    # the "webots" preset is exactly the camera the defaults describe
+    assert c.camera_preset == "webots"
+    assert {k: getattr(c, k) for k in CAMERA_PRESETS["webots"]} == CAMERA_PRESETS["webots"]
     geo = world_options(c)["camera_geometry"]
-    assert geo == mount_geometry("body")
+    assert (geo.hfov_deg, geo.horizon_row, geo.height, geo.forward) == (45.0, 15.0, 0.145, -0.06)
+    # RobotEnv's own mounts stay the first reading, "ours": a run's config.json without the
+    # camera keys (made before they existed) ran with it
+    old = load_config("method-b", overrides=["camera_preset=ours"])
+    assert world_options(old)["camera_geometry"] == mount_geometry("body")
 
 
 def test_a_preset_sets_the_camera_keys_and_a_key_beside_it_wins() -> None:

@@ -14,7 +14,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dqnrobot.env import RobotEnv, make_env
+from dqnrobot.config import load_config
+from dqnrobot.env import RobotEnv
+from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.world.sensors import read_sensors
 
 #: The paper's protocol is 260,000 steps per run; at this rate the world costs ~2 min of it.
@@ -75,7 +77,8 @@ def _bench(steps: int) -> dict[str, float]:
     out["env_steps_per_s"], wall, resets = _drive(env, steps, seed=0)
     out["env_steps_wall_per_s"] = wall
     out["resets_in_run"] = float(resets)
-    out["paper_env_steps_per_s"], _, _ = _drive(make_env("figure8", "body", 1000), steps, seed=0)
+    paper_env = make_run_env(load_config("method-d"), 1000)  # the paper's camera and rules
+    out["paper_env_steps_per_s"], _, _ = _drive(paper_env, steps, seed=0)
 
     x, y, h = env.track.train_starts[0]
     env.reset(options={"pose": (x, y, h)})

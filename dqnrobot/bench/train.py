@@ -294,9 +294,10 @@ def _bench_updates(quick: bool) -> dict[str, Any]:
 
 
 def _bench_env(steps: int) -> dict[str, Any]:
-    from dqnrobot.env import make_env
+    from dqnrobot.config import load_config
+    from dqnrobot.experiment.envs import make_run_env
 
-    env = make_env("figure8", "body", max_steps=1000)
+    env = make_run_env(load_config("method-d"), 1000)  # the paper's camera and rules
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     env.step(0)
@@ -360,11 +361,11 @@ keep_freed_memory()  # as training does: the process keeps its peak heap
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import load_config
 from dqnrobot.agent.learner import DQNLearner
-from dqnrobot.env import make_env
+from dqnrobot.experiment.envs import make_run_env
 n, precision = int(sys.argv[1]), sys.argv[2]
 config = load_config("method-d", overrides=[f"precision={precision!r}"])
-env = make_env(config.track, config.camera, max_steps=config.train_max_steps)
-test_env = make_env(config.track, config.camera, max_steps=config.test_max_steps)
+env = make_run_env(config, config.train_max_steps)
+test_env = make_run_env(config, config.test_max_steps)
 env.reset(seed=0)
 learner = DQNLearner(config, seed=0)
 memory = _random_memory(n, n)
