@@ -87,9 +87,10 @@ TRAJECTORY_COLUMNS = (
     "min_sensor",
     *Q_COLUMNS,
 )
-#: Decimals of a trajectory row's pose (m, rad) and minimum sensor reading (m): a micrometre,
-#: far finer than anything drawn or tested, and half the bytes of the shortest exact float.
-TRAJECTORY_DECIMALS = 6
+#: Decimals of a trajectory row's pose (m, rad) and minimum sensor reading (m): a tenth of a
+#: millimetre (0.1 mrad), far finer than anything drawn or tested (the robot moves 5 cm a step);
+#: 4 rather than 6 cuts a compressed trajectories file by a fifth, for the 60 MB of results.
+TRAJECTORY_DECIMALS = 4
 #: Experiment 2's summary, one row per (seed, start).
 EVAL_COLUMNS = (
     "seed",

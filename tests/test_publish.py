@@ -103,7 +103,7 @@ def test_a_published_run_reads_back_to_the_same_numbers_and_report(
     assert write_report(plain).read_text() == report_before
 
 
-def test_trajectories_keep_a_micrometre(trained: Path) -> None:
+def test_trajectories_keep_a_tenth_of_a_millimetre(trained: Path) -> None:
     traj = pd.read_csv(trained / "method-c" / "seed-0" / "trajectories.csv", dtype=str)
     for col in ("x", "y", "heading", "min_sensor"):
         decimals = traj[col].str.partition(".")[2].str.len()
