@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dqnrobot.errors import DqnRobotError
 
 CONFIG_JSON = "config.json"
@@ -91,6 +93,23 @@ TRAJECTORY_COLUMNS = (
 #: millimetre (0.1 mrad), far finer than anything drawn or tested (the robot moves 5 cm a step);
 #: 4 rather than 6 cuts a compressed trajectories file by a fifth, for the 60 MB of results.
 TRAJECTORY_DECIMALS = 4
+#: Decimals of a wall time (s) in a train log: a millisecond (full float64 digits of a clock
+#: reading are noise, and they made a third of a compressed train log).
+WALL_TIME_DECIMALS = 3
+
+
+def as_float32(value: float) -> float:
+    """A float32 quantity (a Q-value, a mean loss) as the logs keep it: the shortest decimal that
+    reads back as the same float32.
+
+    Lossless at the network's precision, and order-preserving (an action is still the argmax of
+    its logged Q-values), while a float32 printed as a float64 carries 16-17 digits of which
+    the last 8 are noise. The value returned is the one written, so a row in memory equals the
+    row read back.
+    """
+    return float(np.format_float_positional(np.float32(value), unique=True))
+
+
 #: Experiment 2's summary, one row per (seed, start).
 EVAL_COLUMNS = (
     "seed",

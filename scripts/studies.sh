@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
-# Issue 14's study runs (sensitivity, camera, restart, era), resumable across sessions: seed 0 of every cell of every study first,
-# then seed 1, then seed 2, so a partial study is a whole grid. Finished runs (committed ones
-# included) are skipped. After runs finish: dqnrobot publish results/studies/<name>, then
-# dqnrobot report --study <name>, then git add $(dqnrobot publish results/studies/<name> --files).
+# Issue 14's study runs (sensitivity, camera, restart, era), resumable across sessions: seed 0
+# of every cell of every study first, then seed 1, then seed 2, so a partial study is a whole
+# grid. Finished runs (committed ones included) are skipped. After runs finish:
+#   dqnrobot publish results/studies/<name>; dqnrobot report --study <name>
+#   git add $(dqnrobot publish results/studies/<name> --files)
 # To keep editing a checkout while the runs go, run the script of a frozen one (git worktree add
 # --detach ../runner HEAD; make install there) into this checkout's results:
-#   DQNROBOT=../runner/.venv/bin/dqnrobot RESULTS=$PWD/results/studies bash ../runner/scripts/studies.sh
+#   DQNROBOT=../runner/.venv/bin/dqnrobot RESULTS=$PWD/results/studies \
+#     bash ../runner/scripts/studies.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D=${DQNROBOT:-.venv/bin/dqnrobot}
 R=${RESULTS:-results/studies}
 # Two cells are the sensitivity cell gamma-0.9_terminal-yes_rmsprop-ours config for config (the
-# defaults with num_tests = 20): camera-ours_line-on's (a) and (b) and restart-road's (b) and (c).
+# first defaults, before issue 14 decided them, at num_tests = 20): camera-ours_line-on's (a)
+# and (b) and restart-road's (b) and (c).
 # Their seed folders are relative symbolic links to its finished runs, not trained twice (seed 0
 # of camera-ours_line-on, trained before the links, gave the same files as the sensitivity cell's).
 # Git stores the link; `dqnrobot study` reads the run through it and still refuses it if its

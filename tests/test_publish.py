@@ -111,6 +111,28 @@ def test_trajectories_keep_a_tenth_of_a_millimetre(trained: Path) -> None:
         assert decimals.max() >= layout.TRAJECTORY_DECIMALS - 1  # rounded, not truncated to less
 
 
+def test_logs_keep_float32_digits_and_milliseconds(trained: Path) -> None:
+    """Q-values and mean losses are written with the digits of a float32, not of a float64 (where
+    the last 8 are noise), and a train log's wall times to the millisecond."""
+    rdir = trained / "method-c" / "seed-0"
+    train = pd.read_csv(rdir / "train.csv", dtype=str)
+    evaluated = pd.read_csv(trained / "method-c" / "eval-figure8-trajectories.csv", dtype=str)
+    columns = [
+        train["mean_loss"],
+        train["mean_max_q"],
+        *(pd.read_csv(rdir / "trajectories.csv", dtype=str)[q] for q in layout.Q_COLUMNS),
+        *(evaluated[q] for q in layout.Q_COLUMNS),
+    ]
+    for col in columns:
+        values = col.dropna()
+        assert len(values) > 0
+        # each is already the shortest decimal of its float32: writing it again changes nothing
+        assert all(float(v) == layout.as_float32(float(v)) for v in values), col.name
+        assert values.str.lstrip("-").str.replace(".", "").str.strip("0").str.len().max() <= 9
+    assert train["wall_time"].str.partition(".")[2].str.len().max() <= layout.WALL_TIME_DECIMALS
+    assert (train["wall_time"].astype(float) > 0).all()
+
+
 def test_the_published_network_is_the_final_target_in_bfloat16(trained: Path) -> None:
     rdir = trained / "method-c" / "seed-0"
     raw = torch.load(rdir / "target.pt", weights_only=True)

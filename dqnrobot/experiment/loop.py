@@ -36,6 +36,12 @@ Progress = Callable[[dict[str, Any]], None]
 PROGRESS_EVERY = 50
 
 
+def mean_or_nan(total: float, count: int) -> float:
+    """An episode's mean loss or max Q over its updates, as the train log keeps it (float32
+    digits); NaN (an empty cell) for an episode of the warm-up, which made no update."""
+    return layout.as_float32(total / count) if count else float("nan")
+
+
 def _test_reset_seed(seed: int, test: int) -> int:
     # Each test run resets its env with its own seed, so a test depends only on (seed, test
     # number, network) and the test env needs no snapshot in the checkpoint.
@@ -260,9 +266,11 @@ def train_seed(
                             "steps": ep_steps,
                             "return": ep_return,
                             "collisions": int(bool(info["collided"])),
-                            "mean_loss": ep_loss / ep_updates if ep_updates else float("nan"),
-                            "mean_max_q": ep_maxq / ep_updates if ep_updates else float("nan"),
-                            "wall_time": elapsed_before + time.monotonic() - t0,
+                            "mean_loss": mean_or_nan(ep_loss, ep_updates),
+                            "mean_max_q": mean_or_nan(ep_maxq, ep_updates),
+                            "wall_time": round(
+                                elapsed_before + time.monotonic() - t0, layout.WALL_TIME_DECIMALS
+                            ),
                         }
                     ]
                 )

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from dqnrobot.actions import TURN_LEFT, TURN_RIGHT
-from dqnrobot.layout import TRAJECTORY_DECIMALS
+from dqnrobot.layout import TRAJECTORY_DECIMALS, as_float32
 
 #: Called once per state of an episode with ``(obs, q, info, env)``: the video hooks in here.
 StepHook = Callable[[np.ndarray, np.ndarray, dict[str, Any], Any], None]
@@ -85,7 +85,7 @@ def greedy_episode(
                 "reward": float(reward),
                 "collided": ep.collided,
                 "min_sensor": min_sensor,
-                **{f"q{a}": float(q[a]) for a in range(len(q))},
+                **{f"q{a}": as_float32(q[a]) for a in range(len(q))},
             }
         )
         ep.reward += float(reward)
