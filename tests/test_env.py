@@ -14,9 +14,11 @@ from gymnasium.utils.env_checker import check_env
 
 import dqnrobot  # noqa: F401  (registers the ids)
 from dqnrobot.actions import BACKWARD, FORWARD, TURN_LEFT
+from dqnrobot.config import paper_defaults
 from dqnrobot.env import FAR_DISTANCE, RECOVER_TOLERANCE, RobotEnv, make_env
 from dqnrobot.env_state import restore, snapshot
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment.envs import make_run_env
 
 
 def test_check_env_raw_and_wrapped() -> None:
@@ -41,9 +43,18 @@ def test_spaces_and_paper_state() -> None:
     assert not np.array_equal(nxt[1], nxt[0])
 
 
-def test_registered_ids_match_make_env() -> None:
+def test_registered_ids_are_the_world_a_run_trains_in() -> None:
     env = gym.make("dqnrobot/Figure8-v0", camera="nobody", max_episode_steps=300)
-    ref = make_env("figure8", camera="nobody", max_steps=300)
+    ref = make_run_env({**paper_defaults(), "camera": "nobody"}, 300)
+    robot = env.unwrapped
+    assert robot.restart_heading == paper_defaults()["restart_heading"] == "four"
+    assert robot.camera.geometry.hfov_deg == paper_defaults()["camera_hfov_deg"]
+    # RobotEnv's own defaults (the first reading, what an old config.json without the keys ran
+    # with) differ, so this is not make_env's world; a keyword still overrides the paper's
+    assert make_env(camera="nobody").unwrapped.restart_heading == "road"
+    assert (
+        gym.make("dqnrobot/Figure8-v0", restart_heading="road").unwrapped.restart_heading == "road"
+    )
     a, _ = env.reset(seed=3)
     b, _ = ref.reset(seed=3)
     assert a.shape == (2, 30, 50) and np.array_equal(a, b)

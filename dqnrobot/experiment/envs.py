@@ -46,6 +46,30 @@ def world_options(config: Config | Mapping[str, Any]) -> dict[str, Any]:
     return options
 
 
+def paper_robot_env(
+    track: str | Path = "figure8",
+    camera: str = "body",
+    max_episode_steps: int | None = 1000,
+    render_mode: str | None = None,
+    **world: Any,
+) -> gym.Env:
+    """The registered ids' entry point: a RobotEnv in the world of ``experiments/paper.toml``
+    (the camera, restart and reward keys a run trains with), for the mount asked.
+
+    Args:
+        track: a shipped course's name or a course file.
+        camera: the mount, ``"body"`` or ``"nobody"``: its geometry comes from the paper's keys.
+        max_episode_steps: the episode's step cap (``gymnasium.make`` adds the TimeLimit).
+        render_mode: None or ``"rgb_array"``.
+        world: RobotEnv keywords that override the paper's (``restart_heading="road"``, ...).
+    """
+    from dqnrobot.config import paper_defaults
+    from dqnrobot.env import RobotEnv
+
+    options = world_options({**paper_defaults(), "camera": camera}) | world
+    return RobotEnv(track, camera, max_episode_steps, render_mode, **options)
+
+
 def make_run_env(
     config: Config | Mapping[str, Any],
     max_steps: int,
