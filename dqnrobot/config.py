@@ -73,7 +73,7 @@ class Config:
     probe_starts: bool  #: at every test also drive from every test start (probe.csv)
     reuse_measure: str  #: best-target reuse judges "test" (the paper's one start) or "probe"
     device: str  #: "cpu", "cuda" or "auto"
-    precision: str  #: "fp32" or "bf16"
+    precision: str  #: "auto", "bf16", "fp32-fast" or "fp32" (agent/engine/select.py)
 
     @property
     def total_steps(self) -> int:
@@ -93,7 +93,7 @@ _CHOICES = {
     "reuse_measure": ("test", "probe"),
     "loss": ("mse", "huber"),
     "device": ("cpu", "cuda", "auto"),
-    "precision": ("fp32", "bf16"),
+    "precision": ("auto", "bf16", "fp32-fast", "fp32"),  # agent/engine/select.py's PRECISIONS
 }
 
 

@@ -42,7 +42,9 @@ def _pair(config: Config, monkeypatch: pytest.MonkeyPatch) -> tuple[DQNLearner, 
 def test_by_hand_trains_like_autograd_bit_for_bit(
     monkeypatch: pytest.MonkeyPatch, loss: str, double_dqn: bool, batch_size: int
 ) -> None:
-    config = dataclasses.replace(load_config("method-d"), loss=loss, double_dqn=double_dqn)
+    config = dataclasses.replace(
+        load_config("method-d", overrides=["precision='bf16'"]), loss=loss, double_dqn=double_dqn
+    )
     hand, auto = _pair(config, monkeypatch)
     memory = _random_memory(2_000, 600)
     probe = memory.sample(8).obs
@@ -129,7 +131,7 @@ def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
 
 
 def test_by_hand_only_where_the_amx_kernels_run(monkeypatch: pytest.MonkeyPatch) -> None:
-    paper = load_config("method-d")
+    paper = load_config("method-d", overrides=["precision='bf16'"])
     fp32 = DQNLearner(dataclasses.replace(paper, precision="fp32"), seed=0)
     assert fp32.engine.describe()["name"] == "plain"
     monkeypatch.setattr(cpu, "BY_HAND", False)
@@ -149,7 +151,12 @@ def test_by_hand_only_where_the_amx_kernels_run(monkeypatch: pytest.MonkeyPatch)
 def test_the_one_pass_step_from_bf16_gradients_is_add_then_step_then_cast() -> None:
     def setup() -> cpu.CpuEngine:
         torch.manual_seed(0)
-        engine = cpu.CpuEngine(QNetwork(), QNetwork(), load_config("method-d"), by_hand=False)
+        engine = cpu.CpuEngine(
+            QNetwork(),
+            QNetwork(),
+            load_config("method-d", overrides=["precision='bf16'"]),
+            by_hand=False,
+        )
         flat = engine.flat
         with torch.no_grad():  # awkward weights: denormals, exact zeros of both signs
             flat.data[:50] = 1e-39

@@ -12,6 +12,7 @@ import torch
 from protocols import as_sets, tiny
 from typer.testing import CliRunner
 
+from dqnrobot.agent.engine import select
 from dqnrobot.cli import app
 from dqnrobot.config import load_config
 from dqnrobot.experiment import store
@@ -56,7 +57,10 @@ def test_a_run_writes_every_file_of_the_layout(method_b_run) -> None:
     assert record["method"] == "method-b"
     assert record["seed"] == 0
     assert record["protocol"] is None
-    assert record["config"] == config.to_dict()
+    # the config as run: "auto" recorded as the precision this machine gave it
+    resolved = select.resolve_precision(config.precision).precision
+    assert record["config"] == {**config.to_dict(), "precision": resolved}
+    assert record["engine"]["precision"] == resolved
     assert record["version"]
 
     model = torch.load(rdir / "model.pt", weights_only=True)

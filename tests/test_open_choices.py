@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
+from engines import FAST_PRECISIONS
 from gymnasium.utils.env_checker import check_env
 
 from dqnrobot.config import CAMERA_PRESETS, load_config
@@ -186,7 +187,7 @@ def test_check_env_passes_with_every_knob_turned() -> None:
         check_env(env, skip_render_check=True)
 
 
-@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+@pytest.mark.parametrize("precision", [*FAST_PRECISIONS, "fp32"])
 def test_graves_style_rmsprop_runs_torchs_step_not_the_plain_kernel(precision: str) -> None:
     """Momentum and centring exist only in torch's RMSprop: every step must be torch's (the
     one-pass kernels compute the plain update only), so its momentum buffer moves each step."""

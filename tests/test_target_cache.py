@@ -6,6 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from engines import FAST_ENGINES, FAST_PRECISIONS
 
 from dqnrobot.agent.engine import cpu
 from dqnrobot.agent.engine.cpu import FILL_CHUNK, TargetValueCache, weights_version
@@ -30,53 +31,63 @@ def memory() -> ReplayMemory:
     return mem
 
 
-def test_only_the_cpu_fast_path_caches() -> None:
-    assert DQNLearner(load_config("method-d"), seed=0).engine.cache is not None
-    fp32 = DQNLearner(load_config("method-d", overrides=["precision='fp32'"]), seed=0)
+def _config(precision: str = "fp32-fast", method: str = "method-d"):
+    return load_config(method, overrides=[f"precision={precision!r}"])
+
+
+@pytest.mark.parametrize("precision", FAST_PRECISIONS)
+def test_only_the_cpu_fast_paths_cache(precision: str) -> None:
+    assert DQNLearner(_config(precision), seed=0).engine.cache is not None
+    fp32 = DQNLearner(_config("fp32"), seed=0)
     assert not fp32.engine.describe()["target_cache"]
 
 
-def _bf16_net(seed: int, by_hand: bool = True, monkeypatch=None):
-    """The CPU engine's Q-values of a fresh target network, by hand or through the operators."""
+def _fast_net(seed: int, precision: str = "fp32-fast", by_hand: bool = True, monkeypatch=None):
+    """A CPU engine's Q-values of a fresh target network (bf16: by hand or through the
+    operators)."""
     if not by_hand:
         monkeypatch.setattr(cpu, "BY_HAND", False)
-    learner = DQNLearner(load_config("method-d"), seed=seed)
+    learner = DQNLearner(_config(precision), seed=seed)
     return lambda states: learner.engine.q_values(learner.target, states)
 
 
-@pytest.mark.parametrize("by_hand", [True, False])
-def test_a_state_gets_the_same_q_values_in_any_batch(by_hand: bool, monkeypatch) -> None:
-    # What makes caching exact on the CPU fast path: the network's output for one state does not
-    # depend on the other states of its batch. (fp32's oneDNN kernels do not promise this, and
-    # the fp32 reference learner does not cache.)
-    net = _bf16_net(0, by_hand, monkeypatch)
+@pytest.mark.parametrize("precision, by_hand", FAST_ENGINES)
+def test_a_state_gets_the_same_q_values_in_any_batch(
+    precision: str, by_hand: bool, monkeypatch
+) -> None:
+    # What makes caching exact on the CPU fast paths: the network's output for one state does
+    # not depend on the other states of its batch. (MKL's fp32 GEMM does not promise this, so
+    # the fp32 engine's Q-values take the fully connected layers row by row; the plain fp32
+    # reference learner does not cache.)
+    net = _fast_net(0, precision, by_hand, monkeypatch)
     x = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
     full = net(x)
     for rows in ([0], [3, 4, 5], list(range(7, 23)), list(range(31, -1, -2))):
         assert torch.equal(net(x[rows]), full[rows])
 
 
-@pytest.mark.parametrize("by_hand", [True, False])
+@pytest.mark.parametrize("precision, by_hand", FAST_ENGINES)
 def test_a_state_gets_the_same_q_values_in_a_fill_chunk_as_alone(
-    by_hand: bool, monkeypatch
+    precision: str, by_hand: bool, monkeypatch
 ) -> None:
-    # The cache fills itself in chunks of FILL_CHUNK states through the bf16 copy of the target
-    # and serves those values to minibatches: chunk and minibatch must agree to the bit.
-    shadow = _bf16_net(1, by_hand, monkeypatch)
+    # The cache fills itself in chunks of FILL_CHUNK states through the target (bf16: its bf16
+    # copy) and serves those values to minibatches: chunk and minibatch must agree to the bit.
+    shadow = _fast_net(1, precision, by_hand, monkeypatch)
     x = torch.randint(0, 256, (FILL_CHUNK, 2, 30, 50), dtype=torch.uint8)
     chunk = shadow(x)
     for rows in ([5], list(range(16)), list(range(FILL_CHUNK - 1, 0, -4)), list(range(32, 64))):
         assert torch.equal(shadow(x[rows]), chunk[rows])
 
 
+@pytest.mark.parametrize("precision", FAST_PRECISIONS)
 @pytest.mark.parametrize(
     "method, with_memory",
     [("method-d", False), ("method-e", False), ("method-d", True), ("method-e", True)],
 )  # e: Double DQN; with_memory: the cache fills itself from the replay memory
 def test_learning_with_the_cache_is_identical_to_learning_without(
-    memory, method: str, with_memory: bool
+    memory, method: str, with_memory: bool, precision: str
 ) -> None:
-    config = load_config(method)
+    config = _config(precision, method)
     plain = DQNLearner(config, seed=0)
     plain.engine.cache = None  # every target value forwarded
     cached = DQNLearner(config, seed=0)
@@ -108,7 +119,7 @@ def _np(net):
 def test_a_fill_forwards_only_what_the_cache_lacks() -> None:
     rng = np.random.default_rng(2)
     mem = ReplayMemory(300, seed=0)
-    net = _bf16_net(2)
+    net = _fast_net(2)
     cache = TargetValueCache(capacity=300, num_actions=4)
 
     obs = rng.integers(0, 256, (2, 30, 50), dtype=np.uint8)
@@ -144,14 +155,19 @@ def test_a_fill_forwards_only_what_the_cache_lacks() -> None:
         )
 
 
-def test_every_change_of_the_target_empties_the_cache(memory) -> None:
-    config = load_config(str(experiments_dir() / "paper.toml"))
+@pytest.mark.parametrize("precision", FAST_PRECISIONS)
+def test_every_change_of_the_target_empties_the_cache(memory, precision: str) -> None:
+    config = load_config(
+        str(experiments_dir() / "paper.toml"), overrides=[f"precision={precision!r}"]
+    )
     learner = DQNLearner(config, seed=0)
     batch = memory.sample(32)
     ids = batch.transition_ids
     next_obs = torch.as_tensor(batch.next_obs)
 
     def fresh() -> torch.Tensor:  # a forward of the target's weights as they are now
+        if precision == "fp32-fast":
+            return cpu.layers(list(learner.target.parameters()), next_obs, rowwise=True)
         weights = [p.to(torch.bfloat16) for p in learner.target.parameters()]
         return cpu.layers(weights, next_obs)
 
@@ -195,7 +211,7 @@ def test_weights_version_sees_in_place_writes_and_swaps() -> None:
 
 
 def test_cache_keys_on_transition_numbers_not_slots() -> None:
-    net = _bf16_net(3)
+    net = _fast_net(3)
     cache = TargetValueCache(capacity=4, num_actions=4)
     states = torch.randint(0, 256, (2, 2, 30, 50), dtype=torch.uint8)
     first = cache.values(_np(net), (0,), states, np.array([1, 2]))

@@ -16,6 +16,7 @@ business (agent/engine/), chosen once from the config and the machine.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -79,9 +80,11 @@ class DQNLearner:
             )
         if config.loss not in ("mse", "huber"):
             raise DqnRobotError(f"loss = {config.loss!r}; choose mse or huber")
-        self.config = config
         self.seed = int(seed)
         self.device = resolve_device(device if device is not None else config.device)
+        # "auto": this machine's engine (agent/engine/select.py); self.config says which
+        precision = engine.resolve_precision(config.precision, self.device.type).precision
+        self.config = config = dataclasses.replace(config, precision=precision)
         self.gamma = float(config.gamma)
         self.double_dqn = bool(config.double_dqn)
         self.loss_name = config.loss

@@ -25,6 +25,7 @@ from dqnrobot import layout
 from dqnrobot.config import Config
 from dqnrobot.experiment import faults, store
 from dqnrobot.experiment.envs import make_run_env
+from dqnrobot.experiment.precision import pin_precision
 from dqnrobot.experiment.probe import probe_score, run_probe
 from dqnrobot.experiment.rollout import greedy_episode
 
@@ -71,6 +72,22 @@ def run_test(
     return ep.reward, ep.steps, ep.collided, ep.rows
 
 
+def engine_record(learner: Any, requested: str) -> dict[str, Any]:
+    """config.json's ``"engine"``: what computed the networks, the precision asked for and the
+    one it ran at, and why that one."""
+    from dqnrobot.agent.engine.select import resolve_precision
+
+    resolution = resolve_precision(requested, learner.device.type)
+    return {
+        **learner.engine.describe(),
+        "precision": learner.config.precision,
+        "requested": requested,
+        "why": resolution.why
+        if resolution.precision == learner.config.precision
+        else "the precision this run began with",
+    }
+
+
 def train_seed(
     config: Config,
     seed: int,
@@ -97,7 +114,7 @@ def train_seed(
         DqnRobotError: another process trains this folder (its pid is named), the folder holds an
             unfinished run of another config, or its checkpoint is corrupt.
     """
-    from dqnrobot.agent.learner import DQNLearner
+    from dqnrobot.agent.learner import DQNLearner, resolve_device
     from dqnrobot.agent.replay import ReplayMemory
     from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
     from dqnrobot.env_state import restore, snapshot
@@ -111,6 +128,9 @@ def train_seed(
     lock = store.RunLock(run_dir)
     lock.acquire()
     try:
+        requested = config.precision
+        # "auto": the precision this run began with, or this machine's choice for a new run
+        config = pin_precision(config, run_dir, resolve_device(config.device).type)
         why = store.config_mismatch(run_dir, config.to_dict(), seed)
         if why:
             raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
@@ -155,7 +175,7 @@ def train_seed(
             store.atomic_write_json(
                 run_dir / layout.CONFIG_JSON,
                 store.config_record(
-                    config.to_dict(), method, seed, protocol, learner.engine.describe()
+                    config.to_dict(), method, seed, protocol, engine_record(learner, requested)
                 ),
             )
         else:

@@ -19,6 +19,7 @@ from dqnrobot.config import Config, load_config, method_name
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import backends, faults, store
 from dqnrobot.experiment.backends.base import Job, say
+from dqnrobot.experiment.precision import pin_precision
 
 
 @dataclass(frozen=True)
@@ -43,14 +44,17 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[Job], 
     returns (the jobs to run, the folders to move aside first), so that every method and seed is
     checked before the results directory is touched."""
     jobs, aside = [], []
-    config, name = plan.config, plan.name
+    name = plan.name
     label = f"{plan.cell}/{name}" if plan.cell else name
     for seed in seeds:
         rdir = layout.run_dir(plan.out, name, seed)
         store.check_unlocked(rdir)
+        config = plan.config
         if rdir.exists() and force:
             aside.append(rdir)
         else:
+            # "auto" is the precision a run already began with (the worker decides a new one's)
+            config = pin_precision(config, rdir)
             # A finished run counts as done only for the config it ran: a quick run in the same
             # folder must not stand in for the paper's protocol.
             why = store.config_mismatch(rdir, config.to_dict(), seed)

@@ -8,13 +8,17 @@ An engine holds the online network's optimiser and answers four questions::
     step(obs, loss_fn)                one RMSProp step on loss_fn(Q(obs, .)) -> (loss, Q(obs, .))
     optimizer_state() / load_optimizer_state(state)
 
-``choose`` picks one, once, from the config and the machine:
+``choose`` picks one, once, from the config and the machine (``precision = "auto"`` resolved
+by engine/select.py from what the CPU computes natively):
 
 - ``PlainEngine`` (``precision = "fp32"``, and any GPU): the module's forward, autograd and
   ``torch.optim.RMSprop``, nothing else: the reference.
-- ``CpuEngine`` (``precision = "bf16"`` on a CPU, engine/cpu.py): bf16, channels-last, flat
-  parameters, C++/AMX kernels that check themselves against the operators (engine/kernels.py),
-  the update by hand, kept target values. The same numbers every run, fast.
+- ``CpuEngine`` in bf16 (``precision = "bf16"`` on a CPU, engine/cpu.py; what "auto" gives where
+  the CPU has AMX-BF16): bf16, channels-last, flat parameters, C++/AMX kernels that check
+  themselves against the operators (engine/kernels.py), the update by hand, kept target values.
+  The same numbers every run, fast.
+- ``CpuEngine`` in fp32 (``precision = "fp32-fast"``; what "auto" gives on every other CPU):
+  the same layout, fused pool + ReLU, flat RMSProp and kept target values in fp32, autograd.
 """
 
 from __future__ import annotations
@@ -26,8 +30,9 @@ import numpy as np
 import torch
 from torch import nn
 
-#: The values of ``config.precision``: the plain fp32 reference, or the bf16 engine.
-PRECISIONS = ("fp32", "bf16")
+from dqnrobot.agent.engine.select import PRECISIONS, resolve_precision
+
+__all__ = ["PRECISIONS", "PlainEngine", "choose", "resolve_precision"]
 
 
 class PlainEngine:
@@ -86,11 +91,13 @@ def choose(
     target: nn.Module,
     device: torch.device,
 ) -> Any:
-    """The engine for ``config.precision`` on ``device``: ``CpuEngine`` for bf16 on a CPU,
-    ``PlainEngine`` otherwise (fp32 anywhere; on a GPU bf16 runs as fp32, which is fast enough
-    there)."""
-    if config.precision == "bf16" and device.type == "cpu":
+    """The engine for ``config.precision`` on ``device`` ("auto" resolved here first): the
+    ``CpuEngine`` in bf16 or fp32 for "bf16" / "fp32-fast" on a CPU, ``PlainEngine`` otherwise
+    ("fp32" anywhere; on a GPU every precision runs as plain fp32, which is fast there)."""
+    precision = resolve_precision(config.precision, device.type).precision
+    if device.type == "cpu" and precision in ("bf16", "fp32-fast"):
         from dqnrobot.agent.engine.cpu import CpuEngine
 
-        return CpuEngine(online, target, config)
+        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        return CpuEngine(online, target, config, dtype=dtype)
     return PlainEngine(online, target, config)

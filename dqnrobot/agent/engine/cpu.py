@@ -1,5 +1,12 @@
-"""The CPU engine (``precision = "bf16"`` on a CPU): the learner's networks computed in bf16
-with the same bits every time, fast.
+"""The CPU engines: the learner's networks computed in bf16 (``precision = "bf16"``) or fp32
+(``precision = "fp32-fast"``) on a CPU, with the same bits every time, fast.
+
+The fp32 engine is the bf16 one without the casts and without the update by hand (whose kernels
+are AMX, bf16 only): the same layout, pool order, fused pool + ReLU, flat RMSProp and target-value
+cache, autograd over the layers of ``ops.py`` in fp32. It is what CPUs without native bf16 get
+(engine/select.py); its numbers are fp32's, not the plain engine's bits (oneDNN sums a
+channels-last convolution in another order), and it learns like the plain engine
+(tests/test_fast_path.py).
 
 What it does differently from the plain engine, each changing no number:
 
@@ -45,6 +52,8 @@ _INPUT = (2, 30, 50)
 FILL_CHUNK = 128
 #: The kernel checks the update by hand needs (``kernels.CHECKS``).
 BY_HAND_KERNELS = ("first_layer_amx", "second_layer_amx", "linear_amx", "pool_relu")
+#: The kernel checks whose kernels the fp32 engine runs (the rest are bf16 only).
+FP32_KERNELS = ("pool_relu", "rmsprop")
 #: False: the update always takes autograd (``DQNROBOT_BACKPROP=0``; tests switch it to compare).
 BY_HAND = os.environ.get("DQNROBOT_BACKPROP", "1") != "0"
 
@@ -62,7 +71,8 @@ class CpuEngine:
             ``replay_capacity``.
         target_cache: keep target values per transition (off only to compare).
         by_hand: take the update by hand where its kernels passed their checks (off only to
-            compare with autograd).
+            compare with autograd; bf16 only).
+        dtype: ``torch.bfloat16`` (the bf16 engine) or ``torch.float32`` (the fp32 engine).
 
     Attributes:
         by_hand: whether the update's gradients and the online forward are written out.
@@ -78,8 +88,12 @@ class CpuEngine:
         config: Any,
         target_cache: bool = True,
         by_hand: bool = True,
+        dtype: torch.dtype = torch.bfloat16,
     ) -> None:
+        if dtype not in (torch.bfloat16, torch.float32):
+            raise ValueError(f"the CPU engine computes in bfloat16 or float32, not {dtype}")
         keep_freed_memory()
+        self.dtype = dtype
         # oneDNN's convolutions, the pools and the kernels take NHWC tensors
         self.online = online.to(memory_format=_CL)
         self.target = target.to(memory_format=_CL)
@@ -94,6 +108,7 @@ class CpuEngine:
         )
         self.by_hand = (
             by_hand
+            and dtype == torch.bfloat16
             and BY_HAND
             and getattr(online, "input_shape", None) == _INPUT
             and kernels.ok(*BY_HAND_KERNELS)
@@ -110,8 +125,10 @@ class CpuEngine:
         passed = (
             [n for n, r in kernels.check_results().items() if r == "ok"] if kernels.ok() else []
         )
+        if self.dtype == torch.float32:  # the others are bf16 only
+            passed = [n for n in passed if n in FP32_KERNELS]
         return {
-            "name": "cpu-bf16",
+            "name": "cpu-bf16" if self.dtype == torch.bfloat16 else "cpu-fp32",
             "update": "by hand" if self.by_hand else "autograd",
             "kernels": passed,
             "target_cache": self.cache is not None,
@@ -126,6 +143,8 @@ class CpuEngine:
                 f"QNetwork expects (B, {', '.join(map(str, net.input_shape))}), "
                 f"got {tuple(states.shape)}"
             )
+        if self.dtype == torch.float32:
+            return layers(list(net.parameters()), states, rowwise=True)
         weights = self.flat.bf16() if net is self.online else self._bf16_of(net)
         if self.by_hand and states.dtype == torch.uint8:
             return forward(weights, states)[0]
@@ -159,7 +178,11 @@ class CpuEngine:
                 (grad_q,) = torch.autograd.grad(loss, q_all)
             self._step_from_grads(backward(weights, tape, grad_q))
             return loss.detach(), q_all.detach()
-        q_all = layers([p.to(torch.bfloat16) for p in self.flat.params], obs)
+        if self.dtype == torch.float32:
+            weights = self.flat.params  # autograd accumulates into their flat .grad views
+        else:
+            weights = [p.to(torch.bfloat16) for p in self.flat.params]
+        q_all = layers(weights, obs)
         loss = loss_fn(q_all)
         self.flat.zero_grad()
         loss.backward()  # accumulates in place into the zeroed views
@@ -241,20 +264,38 @@ class CpuEngine:
 
 
 # ---------------------------------------------------------------------------- the network
-def layers(weights: Weights, pixels: torch.Tensor) -> torch.Tensor:
-    """QNetwork's function in bf16, differentiable (autograd over ``ops``): float32 ``(B, 4)``.
+def layers(weights: Weights, pixels: torch.Tensor, rowwise: bool = False) -> torch.Tensor:
+    """QNetwork's function in the weights' dtype (bf16 or fp32), differentiable (autograd over
+    ``ops``): float32 ``(B, 4)``.
 
     Args:
-        weights: the eight parameters as bf16 (their casts, to train through them).
+        weights: the eight parameters as bf16 (their casts, to train through them) or as the
+            fp32 parameters themselves.
         pixels: ``(B, 2, 30, 50)`` uint8 states (or floats on the same 0..255 scale).
+        rowwise: the fully connected layers one state at a time (``linear_rows``), so that a
+            state's values do not depend on its batch (for the fp32 engine's Q-values).
     """
     w1, b1, w2, b2, w3, b3, w4, b4 = weights
+    linear = linear_rows if rowwise else F.linear
     x = ops.first_layer(pixels, w1, b1, SCALE)
     x = ops.second_layer(x, w2, b2)
     # flatten(1) of an NHWC tensor copies into NCHW order: the same 448 features, in the same
     # order, as QNetwork's, so the fc weights mean the same
-    x = torch.relu(F.linear(x.flatten(1), w3, b3))
-    return F.linear(x, w4, b4).float()
+    x = torch.relu(linear(x.flatten(1), w3, b3))
+    return linear(x, w4, b4).float()
+
+
+def linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``F.linear(x, weight, bias)`` as B independent products of one row each (a batched
+    matrix product of (1, K) by (K, N)): the same bits for a state whatever batch it is in.
+
+    MKL's fp32 GEMM picks its kernel by the number of rows, so ``F.linear`` of a state in a batch
+    of 7 and in one of 128 differ in the last bits, ISA by ISA (measured: on AVX2 code paths at
+    16-50 rows too); the target-value cache and the probe need a state's values to be one
+    function of the state. The convolutions (oneDNN) are batch-independent already."""
+    n = x.shape[0]
+    start = bias.view(1, 1, -1).expand(n, 1, -1)
+    return torch.baddbmm(start, x.unsqueeze(1), weight.t().expand(n, -1, -1)).squeeze(1)
 
 
 @dataclass

@@ -32,6 +32,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from dqnrobot.agent.engine.select import cpu_features
+
 _CSRC = Path(__file__).with_name("csrc")
 _SOURCES = [
     _CSRC / n
@@ -170,6 +172,11 @@ def run_checks(warn: bool = True) -> dict[str, str]:
         if name in _AMX_CHECKS and not _module.first_layer_ready():
             results[name] = "no AMX-BF16 on this CPU (or the OS denies the tile state)"
             continue
+        if name in _AMX_CHECKS and not cpu_features()["AMX-BF16"]:
+            # ONEDNN_MAX_CPU_ISA / ATEN_CPU_CAPABILITY below AMX: the operators the kernel
+            # follows are then not oneDNN's AMX ones, so there is nothing to match
+            results[name] = "AMX capped (ONEDNN_MAX_CPU_ISA / ATEN_CPU_CAPABILITY / DQNROBOT_AMX)"
+            continue
         if name.startswith("rmsprop") and not _module.rmsprop_ready():
             results[name] = "this torch has no MKL vmsSqrt to reproduce"
             continue
@@ -230,15 +237,21 @@ def _reference_layer(
 
 
 def _check_pool_relu() -> str:
-    x = _bf16((7, 32, 23, 43), 1.0, 1, cl=True)
-    y, argmax = _module.pool_relu_fwd(x, True)
-    grad = _bf16(tuple(y.shape), 1.0, 2, cl=True)
-    with torch.enable_grad():
-        xr = x.detach().requires_grad_(True)
-        yr = torch.relu(F.max_pool2d(xr, 2))
-        yr.backward(grad)
-    gx = _module.pool_relu_bwd(grad, argmax, x.shape[2], x.shape[3])
-    return _diff(forward=(y, yr.detach()), input_grad=(gx, xr.grad))
+    # bf16 for the bf16 engine, float32 for the fp32 one: one kernel, templated on the type
+    pairs = {}
+    for dtype in (torch.bfloat16, torch.float32):
+        x = _bf16((7, 32, 23, 43), 1.0, 1, cl=True).to(dtype)
+        y, argmax = _module.pool_relu_fwd(x, True)
+        grad = _bf16(tuple(y.shape), 1.0, 2, cl=True).to(dtype)
+        with torch.enable_grad():
+            xr = x.detach().requires_grad_(True)
+            yr = torch.relu(F.max_pool2d(xr, 2))
+            yr.backward(grad)
+        gx = _module.pool_relu_bwd(grad, argmax, x.shape[2], x.shape[3])
+        name = str(dtype).removeprefix("torch.")
+        pairs[f"forward {name}"] = (y, yr.detach())
+        pairs[f"input_grad {name}"] = (gx, xr.grad)
+    return _diff(**pairs)
 
 
 def _check_scale_pixels() -> str:

@@ -11,7 +11,11 @@ functions, each the plain PyTorch operators' bits, with a C++ kernel where one p
                                  where ``first_layer_amx`` passed its check
     second_layer(x, w, b)        pool_relu(conv2d(x, w, b)), in one AMX pass and with AMX
                                  gradients where ``second_layer_amx`` passed
-    scale_pixels(pixels)         (pixels.to(bf16) / 255).contiguous(channels_last)
+    scale_pixels(pixels, scale, dtype)  (pixels.to(dtype) * scale).contiguous(channels_last)
+
+The fp32 engine runs the same functions on fp32 tensors: the kernels that take fp32 (pool_relu)
+run, the bf16-only ones (the AMX layers, the first conv's row-unfolded weight gradient) step
+aside for the operators.
 """
 
 from __future__ import annotations
@@ -186,7 +190,7 @@ def first_layer(
         and kernels.ok("first_layer_amx")
     ):
         return _FirstLayer.apply(pixels, weight, bias)
-    x = scale_pixels(pixels, scale)
+    x = scale_pixels(pixels, scale, weight.dtype)
     return pool_relu(first_conv(x, weight, bias, pixels, scale))
 
 
@@ -252,9 +256,16 @@ def second_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> t
 
 
 # ---------------------------------------------------------------------------- input
-def scale_pixels(pixels: torch.Tensor, scale: float) -> torch.Tensor:
-    """``(pixels.to(bf16) * scale).contiguous(channels_last)`` of uint8 ``(B, C, H, W)`` frames,
-    in one pass where the kernels are built (the same bits either way)."""
-    if pixels.dtype == torch.uint8 and pixels.device.type == "cpu" and kernels.ok("scale_pixels"):
+def scale_pixels(
+    pixels: torch.Tensor, scale: float, dtype: torch.dtype = torch.bfloat16
+) -> torch.Tensor:
+    """``(pixels.to(dtype) * scale).contiguous(channels_last)`` of uint8 ``(B, C, H, W)``
+    frames; for bf16 in one pass where the kernels are built (the same bits either way)."""
+    if (
+        dtype == torch.bfloat16
+        and pixels.dtype == torch.uint8
+        and pixels.device.type == "cpu"
+        and kernels.ok("scale_pixels")
+    ):
         return kernels.module().scale_pixels(pixels, pixel_table(scale))
-    return (pixels.to(torch.bfloat16) * scale).contiguous(memory_format=_CL)
+    return (pixels.to(dtype) * scale).contiguous(memory_format=_CL)
