@@ -265,9 +265,13 @@ def bench_train(
     json_path: Annotated[
         Path | None, typer.Option("--json", help="Also write the numbers here.")
     ] = None,
-    quick: Annotated[bool, typer.Option(help="Fewer repetitions (a smoke run).")] = False,
+    quick: Annotated[
+        bool, typer.Option(help="Fewer repetitions (a smoke run, under a minute).")
+    ] = False,
 ) -> None:
-    """Update, act, env and end-to-end training speed, replay memory size and peak memory."""
+    """This CPU's engines (the yardstick, plain fp32, the default "auto" and the other fast one)
+    timed against each other, with this CPU's targets and the default's GFLOP/s; act, env and
+    end-to-end training speed, replay memory size and peak memory. About 5 minutes."""
     from dqnrobot.bench.train import bench_train as _bench
 
     _bench(json_path=json_path, quick=quick)

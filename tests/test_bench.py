@@ -9,20 +9,31 @@ import numpy as np
 import pytest
 import torch
 
+from dqnrobot.agent.engine import select
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.bench.train import (
     DRAWS_PER_TARGET,
     BaselineUpdate,
+    _loop_steps,
     _random_memory,
     _update_counts,
     bench_train,
+    fp32_peak,
+    layer_macs,
+    targets,
+    update_flops,
+    update_sides,
 )
 from dqnrobot.config import experiments_dir, load_config
 
 KEYS = {
     "baseline_update_ms",
+    "plain_update_ms",
     "update_ms",
     "update_speedup",
+    "default_vs_plain",
+    "update_gflop",
+    "update_gflops",
     "act_ms",
     "env_steps_per_s",
     "train_steps_per_s",
@@ -31,7 +42,12 @@ KEYS = {
     "threads",
     "torch",
     "cpu",
+    "cpu_features",
+    "resolved_precision",
 }
+#: engine.describe()["name"] of each resolved precision on a CPU
+ENGINE_NAMES = {"bf16": "cpu-bf16", "fp32-fast": "cpu-fp32", "fp32": "plain"}
+PAPER = str(experiments_dir() / "paper.toml")
 
 
 @pytest.fixture(scope="module")
@@ -45,12 +61,47 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     out, written = quick
     assert set(out) >= KEYS
     assert written == json.loads(json.dumps(out))  # the JSON holds what was returned
-    for key in KEYS - {"torch", "cpu", "threads"}:
+    assert not out["update_errors"]  # every engine it meant to time was built and timed
+    for key in KEYS - {"torch", "cpu", "threads", "cpu_features", "resolved_precision"}:
         assert out[key] is not None and out[key] > 0, key
     assert out["update_speedup"] == pytest.approx(out["baseline_update_ms"] / out["update_ms"])
+    assert out["default_vs_plain"] == pytest.approx(out["plain_update_ms"] / out["update_ms"])
     assert out["threads"] == 1
     assert out["torch"] == torch.__version__
-    assert out["precision"] == load_config(str(experiments_dir() / "paper.toml")).precision
+    assert out["cpu"] == select.cpu_model() and out["cpu_features"] == select.cpu_features()
+    paper = load_config(PAPER)
+    assert out["precision"] == paper.precision
+    resolution = select.resolve_precision(paper.precision, "cpu")
+    assert out["resolved_precision"] == resolution.precision
+    assert out["resolution_why"] == resolution.why
+    # the default that was timed is the engine "auto" resolves to, as a run builds it
+    assert out["engine"]["name"] == ENGINE_NAMES[resolution.precision]
+    assert isinstance(out["engine"]["kernels"], list)
+    engines = out["engines"]
+    sides, skipped, _ = update_sides(dataclasses.replace(paper, device="cpu"))
+    assert set(engines) == set(sides) and out["not_timed"] == skipped
+    if not out["cpu_features"]["AMX-BF16"]:  # emulated or by autograd there: never timed
+        assert "bf16" not in engines and "bf16" in out["not_timed"]
+    for side, e in engines.items():
+        assert e["update_ms"] > 0 and e["update_wall_ms"] > 0, side
+        assert e["speedup"] == pytest.approx(out["baseline_update_ms"] / e["update_ms"])
+        assert e["gflops"] == pytest.approx(e["gflop_per_update"] * 1e3 / e["update_ms"])
+        if side != "baseline":
+            assert e["resolved"] == (resolution.precision if side == "default" else e["precision"])
+            assert e["engine"]["name"] == ENGINE_NAMES[e["resolved"]], side
+    assert engines["baseline"]["target_forwards_per_update"] == 32  # no cache: next states
+    assert engines["plain"]["engine"]["name"] == "plain"
+    # the achieved rate is the hand-counted FLOPs over the measured time
+    assert out["update_gflop"] == pytest.approx(
+        update_flops(32, out["target_forwards_per_update"]) / 1e9
+    )
+    assert out["update_gflops"] == pytest.approx(out["update_gflop"] * 1e3 / out["update_ms"])
+    if out["peak_gflops"] is not None:
+        assert out["update_peak_share"] == pytest.approx(out["update_gflops"] / out["peak_gflops"])
+    # the targets are this CPU's, each judged on its measured value
+    assert written["targets"] == json.loads(json.dumps(targets(out["cpu_features"])))
+    for key, (op, bound, _) in out["targets"].items():
+        assert out["targets_met"][key] == (out[key] >= bound if op == ">=" else out[key] <= bound)
     # the paper's memory: 100,000 transitions of 30x50 uint8 frames, each frame stored once
     assert out["replay_transitions"] == 100_000
     assert 1500 <= out["replay_bytes_per_transition"] < 6000
@@ -63,13 +114,79 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     # timed at different moments of a shared machine (a busy moment can double one of them), so
     # the bound has room: it catches a loop that skips its updates, not timing noise.
     assert out["train_steps_per_s"] < 3 * 1000 / out["update_ms"]
-    # Every round is one target's life: its first minibatch misses and fills the whole memory,
-    # which holds as many transitions as the round draws / 1.6 (the paper's full memory over C
-    # steps): 20 target forwards per update, as in a paper run, and the other minibatches hit.
-    _, _, per_round = _update_counts(quick=True)
-    assert out["target_forwards_per_update"] == pytest.approx(32 / DRAWS_PER_TARGET, rel=0.05)
-    assert out["target_cache_hit_rate"] == pytest.approx(1 - 1 / per_round)
-    assert out["engine"]["name"] == "cpu-bf16" and isinstance(out["engine"]["kernels"], list)
+    if out["engine"]["target_cache"]:
+        # Every round is one target's life: its first minibatch misses and fills the whole
+        # memory, which holds as many transitions as the round draws / 1.6 (the paper's full
+        # memory over C steps): 20 target forwards per update, as in a paper run, and the
+        # other minibatches hit.
+        _, _, per_round = _update_counts(quick=True)
+        assert out["target_forwards_per_update"] == pytest.approx(32 / DRAWS_PER_TARGET, rel=0.05)
+        assert out["target_cache_hit_rate"] == pytest.approx(1 - 1 / per_round)
+    assert sum(out["seconds"].values()) <= out["bench_seconds"]
+
+
+def test_update_flops_is_the_hand_count() -> None:
+    """conv1: 32 maps of 23 x 43 outputs, each 2 x 8 x 8 multiply-adds; pool -> 11 x 21; conv2:
+    32 of 4 x 14, each 32 x 8 x 8; pool -> 2 x 7 x 32 = 448; fc1 448 x 256; fc2 256 x 4."""
+    assert layer_macs() == {
+        "conv1": 4_050_944,
+        "conv2": 3_670_016,
+        "fc1": 114_688,
+        "fc2": 1_024,
+    }
+    forward = 7_836_672  # the four above
+    # online forward F + backward 2F - conv1 (no input gradient for the observation) per state,
+    # the target's forward F per target state; 2 FLOPs per multiply-add
+    assert update_flops(32, 32) == 2 * (32 * (3 * forward - 4_050_944) + 32 * forward)
+    assert update_flops(32, 32) == 1_746_927_616
+    assert update_flops(32, 20) == 1_558_847_488  # the issue's ~1.5 GFLOP with the cache
+    assert update_flops(32, 0) == pytest.approx(update_flops(32, 20) - 20 * 2 * forward)
+
+
+def test_fp32_peak_is_lanes_times_fma_units_times_clock() -> None:
+    none = dict.fromkeys(select.FEATURES.values(), False)
+    avx512 = {**none, "AVX-512": True, "AVX2": True, "FMA": True}
+    assert fp32_peak(avx512, 2600.0)[0] == pytest.approx(16 * 2 * 2 * 2.6)
+    assert fp32_peak({**none, "AVX2": True, "FMA": True}, 3000.0)[0] == pytest.approx(96.0)
+    assert fp32_peak({**none, "NEON": True}, 2000.0)[0] == pytest.approx(32.0)
+    assert fp32_peak({**none, "AVX2": True}, 3000.0)[0] is None  # no FMA
+    assert fp32_peak(avx512, None)[0] is None
+    assert "assumed" in fp32_peak(avx512, 2600.0)[1]
+
+
+def test_targets_are_per_cpu() -> None:
+    none = dict.fromkeys(select.FEATURES.values(), False)
+    avx2 = {**none, "AVX2": True, "FMA": True}
+    amx = {**avx2, "AVX-512": True, "AVX512-BF16": True, "AMX-BF16": True}
+    assert targets(amx)["update_ms"][:2] == ("<=", 3.5)
+    assert "update_speedup" not in targets(amx)
+    assert targets(avx2)["update_speedup"][:2] == (">=", 2.5)
+    assert "update_ms" not in targets(avx2)
+    assert not {"update_ms", "update_speedup"} & set(targets({**avx2, "AVX-512": True}))
+    for features in (none, avx2, amx):
+        assert targets(features)["default_vs_plain"][:2] == (">=", 1.0)
+
+
+def test_loop_is_sized_to_its_time_budget() -> None:
+    assert _loop_steps(quick=False, update_ms=4.0) == (1_000, 2_000)  # AMX: the most
+    warmup, steps = _loop_steps(quick=False, update_ms=35.0)  # an AVX2-only core
+    assert 1_000 <= steps < 2_000 and steps * 36.5e-3 <= 45.0
+    assert _loop_steps(quick=False, update_ms=500.0)[1] == 300  # never fewer
+    assert _loop_steps(quick=True, update_ms=35.0)[1] <= 300
+
+
+def test_bf16_is_not_timed_without_amx(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With AMX capped away (as on a CPU without it) the default is the fp32 engine, bf16 is left
+    out with the reason, and the plain engine and the yardstick are timed."""
+    paper = load_config(PAPER)
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")  # select reads it: an AVX2-only CPU
+    sides, skipped, res = update_sides(dataclasses.replace(paper, precision="auto"))
+    assert res.precision == "fp32-fast"
+    assert sides == {"baseline": None, "plain": "fp32", "default": "auto"}
+    assert "emulated" in skipped["bf16"]
+    sides, skipped, _ = update_sides(dataclasses.replace(paper, precision="fp32"))
+    assert sides == {"baseline": None, "plain": "fp32", "fp32-fast": "fp32-fast"}
+    assert set(skipped) == {"default", "bf16"}
 
 
 def test_baseline_is_the_papers_update() -> None:
