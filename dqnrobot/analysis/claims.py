@@ -70,6 +70,8 @@ class Claim:
     details: list[str] = field(default_factory=list)
     #: Which episodes the statistic is computed from (MEASURES' keys).
     measure: str = "one start"
+    #: The test numbers (first, last) the statistic averages over; None: the whole run.
+    window: tuple[int, int] | None = None
 
 
 #: The measures a claim can rest on, as the summary table names them, and what they are.
@@ -224,6 +226,7 @@ def claim_c3(evals: pd.DataFrame, runs: list[Run]) -> Claim:
         "C3",
         "(d) rises faster and higher than (c) before ~20 test runs",
         f"mean test reward over tests {w[0]}–{w[1]}, (d) − (c)",
+        window=w,
     )
     margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (C, D))
     return _superiority(claim, per_seed(evals, D, window=w), per_seed(evals, C, window=w), margin)
@@ -237,6 +240,7 @@ def claim_c4(evals: pd.DataFrame, runs: list[Run]) -> Claim:
         "C4",
         "after the middle stage (d) performs about like (c)",
         f"mean test reward over tests {w[0]}–{w[1]}, (d) − (c), equivalence",
+        window=w,
     )
     margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (C, D))
     c = stats.compare(per_seed(evals, D, window=w), per_seed(evals, C, window=w))
@@ -311,15 +315,17 @@ def _reversal_detail(
         if ev is not None and not ev.empty:
             e = ev[ev["start_index"].isin(rev)]
             if len(e):
-                parts.append(f"{m} {e['collided'].mean():.2f}")
+                # per start: some of them are escaped often, others never (issue 28)
+                share = e.groupby("start_index")["collided"].mean().reindex(rev)
+                parts.append(f"{m} " + " | ".join(fmt(v, 2) for v in share.to_numpy()))
         elif "reversal_collided" in scores.columns:
             d = scores[(scores["method"] == m) & (scores["test_number"] >= window[0])]
             if len(d):
                 parts.append(f"{m} {d['reversal_collided'].mean():.2f}")
     if parts:
         claim.details.append(
-            f"collision share from the starts only reversing survives (indices "
-            f"{', '.join(map(str, rev))}), reported apart: {', '.join(parts)}"
+            f"collision share from the starts only reversing survives, reported apart, per start "
+            f"({' | '.join(map(str, rev))}): {'; '.join(parts)}"
         )
 
 
@@ -502,13 +508,40 @@ def claim_c7(results: Path, runs: list[Run], evals: pd.DataFrame) -> Claim:
     return claim
 
 
+def _paper_probe(runs: list[Run]) -> pd.DataFrame | None:
+    """The probe rows of the runs of (a)–(d) when every one of them has a probe.csv, else None."""
+    paper_runs = [r for r in runs if r.method in (A, B, C, D)]
+    if paper_runs and all(r.file("probe.csv").is_file() for r in paper_runs):
+        return load_probe(paper_runs)
+    return None
+
+
 def test_scores(runs: list[Run], evals: pd.DataFrame) -> tuple[pd.DataFrame, str]:
     """(per-test scores, measure): the probe's where every run of (a)–(d) has one (low noise),
     else the paper's one test run per test."""
-    paper_runs = [r for r in runs if r.method in (A, B, C, D)]
-    if paper_runs and all(r.file("probe.csv").is_file() for r in paper_runs):
-        return probe_scores(load_probe(paper_runs)), "probe"
+    probe = _paper_probe(runs)
+    if probe is not None:
+        return probe_scores(probe), "probe"
     return evals, "one start"
+
+
+def reversal_reward_detail(probe: pd.DataFrame, window: tuple[int, int] | None) -> str | None:
+    """The probe's mean reward from each start only reversing survives, per method, over a
+    claim's tests: apart, and each start apart, since some are escaped often and others never."""
+    d = probe[probe["needs_reversal"]]
+    if window is not None:
+        d = d[(d["test_number"] >= window[0]) & (d["test_number"] <= window[1])]
+    if d.empty:
+        return None
+    table = d.groupby(["method", "start_index"])["reward"].mean().unstack()
+    tests = "every test" if window is None else f"tests {window[0]}–{window[1]}"
+    return (
+        f"mean reward from the starts only reversing survives, reported apart, {tests}, per "
+        f"start ({' | '.join(map(str, table.columns))}): "
+        + "; ".join(
+            f"{m} " + " | ".join(fmt(v) for v in row.to_numpy()) for m, row in table.iterrows()
+        )
+    )
 
 
 def evaluate_claims(results: Path, finished: bool = False) -> list[Claim]:
@@ -522,19 +555,17 @@ def evaluate_claims(results: Path, finished: bool = False) -> list[Claim]:
     runs = require_runs(results, finished)
     evals = load_evals(runs)
     traj = load_trajectories(runs)
-    scores, measure = test_scores(runs, evals)
+    probe = _paper_probe(runs)
+    scores, measure = (probe_scores(probe), "probe") if probe is not None else (evals, "one start")
 
     def on_tests(make: Callable[[pd.DataFrame, list[Run]], Claim]) -> Callable[[], Claim]:
         def claim() -> Claim:
             c = make(scores, runs)
             c.measure = measure
-            if measure != "one start":
-                rev = scores.groupby("method")["reversal_reward"].mean()
-                if rev.notna().any():
-                    c.details.append(
-                        "mean reward from the starts only reversing survives, reported apart: "
-                        + ", ".join(f"{m} {fmt(v)}" for m, v in rev.items() if np.isfinite(v))
-                    )
+            if probe is not None:
+                rev = reversal_reward_detail(probe, c.window)
+                if rev is not None:
+                    c.details.append(rev)
                 paper = make(evals, runs)
                 c.details.append(
                     f"the paper's measure (one test run per test from a random start): "

@@ -1,4 +1,5 @@
-"""The paper's figures 6, 8, 9, 11, 12 and 13, drawn from the results files only.
+"""The paper's figures 6, 8, 9, 11, 12 and 13, and one beyond the paper (the probe's reward by
+start and test), drawn from the results files only.
 
 ``plot_all(results)`` draws every figure the runs on disk allow into ``results/figures/`` (PNG and
 PDF each) and prints one line for every figure it has to skip, naming the runs it needs.
@@ -33,6 +34,7 @@ from matplotlib.gridspec import GridSpec  # noqa: E402
 from dqnrobot.actions import NUM_ACTIONS, short_name  # noqa: E402
 from dqnrobot.analysis import stats  # noqa: E402
 from dqnrobot.analysis.results import (  # noqa: E402
+    analysed_runs,
     load_eval_trajectories,
     load_evals,
     load_probe,
@@ -40,9 +42,11 @@ from dqnrobot.analysis.results import (  # noqa: E402
     method_label,
     methods_of,
     probe_scores,
-    require_runs,
+    reversal_starts,
 )
-from dqnrobot.layout import Q_COLUMNS, Run, track_stem  # noqa: E402
+from dqnrobot.analysis.starts import STARTS_FIGURE, start_matrix  # noqa: E402
+from dqnrobot.env import REWARD_FAR  # noqa: E402
+from dqnrobot.layout import PROBE_CSV, Q_COLUMNS, Run, track_stem  # noqa: E402
 
 #: The test start every method's path in fig9 / fig11 / fig12 begins from (index into the course's
 #: ``test_starts``), when the Experiment-2 rollouts exist.
@@ -59,6 +63,8 @@ FIGURE_NAMES = (
     "fig12_state_value",
     "fig13_q_values",
 )
+#: The figures beyond the paper's (REPORT.md shows them in their own sections).
+BEYOND_FIGURE_NAMES = (STARTS_FIGURE,)
 #: Look-ahead along the center line when deciding whether a bend is coming (metres). About two
 #: robot lengths of travel per action times five actions: the horizon Profit Sharing uses (K = 5).
 BEND_LOOKAHEAD = 0.45
@@ -599,6 +605,58 @@ def plot_q_values(results: Path, runs: list[Run]) -> list[Path]:
     return _save(fig, results / "figures", "fig13_q_values")
 
 
+# --- beyond the paper: reward by start and test ---------------------------------------------
+
+
+def plot_starts(results: Path, runs: list[Run]) -> list[Path]:
+    """The probe's reward of every test's network from every test start, mean over seeds, one
+    heat map per method (rows tests, columns starts); the starts only reversing survives are
+    marked, since their columns are the wall, not the network."""
+    probed = [r for r in runs if r.file(PROBE_CSV).is_file()]
+    if not probed:
+        raise _Skip("needs runs with probe.csv (train with the probe on)")
+    probe = load_probe(probed)
+    methods = methods_of(probed)
+    tracks = {str(r.config.get("track", "figure8")) for r in probed}
+    rev = set(reversal_starts(tracks.pop())) if len(tracks) == 1 else set()
+    ncols = min(len(methods), 4) if len(methods) != 5 else 3
+    nrows = -(-len(methods) // ncols)
+    fig = Figure(figsize=(4.0 * ncols + 1.0, 4.2 * nrows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    best = float(REWARD_FAR * max(int(r.config.get("test_max_steps", 0)) for r in probed))
+    image = None
+    for ax, method in zip(axes, methods, strict=False):
+        mats = [start_matrix(probe, method, r.seed) for r in probed if r.method == method]
+        mean = pd.concat(mats).groupby(level=0).mean().sort_index()
+        if mean.empty:  # no test probed from every start yet
+            ax.set_title(f"{method_label(method)}: no complete test", fontsize=9)
+            continue
+        image = ax.imshow(
+            mean.to_numpy(dtype=float),
+            aspect="auto",
+            origin="lower",
+            cmap="viridis",
+            vmin=min(0.0, float(np.nanmin(mean.to_numpy()))),
+            vmax=best if best > 0 else None,
+            extent=(-0.5, mean.shape[1] - 0.5, mean.index.min() - 0.5, mean.index.max() + 0.5),
+        )
+        starts = list(mean.columns)
+        ax.set_xticks(range(len(starts)), [str(s) for s in starts], fontsize=6)
+        for tick, s in zip(ax.get_xticklabels(), starts, strict=True):
+            if s in rev:
+                tick.set_color("#d62728")
+                tick.set_fontweight("bold")
+        ax.set_title(f"{method_label(method)} ({len(mats)} seeds)", fontsize=9)
+        ax.set_xlabel("test start (red: only reversing survives)", fontsize=8)
+        ax.set_ylabel("test run")
+    for ax in axes[len(methods) :]:
+        ax.set_visible(False)
+    if image is not None:
+        fig.colorbar(image, ax=list(axes[: len(methods)]), label="accumulated reward (probe)")
+    fig.suptitle("Beyond the paper: reward by start and test, mean over seeds", fontsize=11)
+    return _save(fig, results / "figures", STARTS_FIGURE)
+
+
 _FIGURES: tuple[tuple[str, Callable[[Path, list[Run]], list[Path]]], ...] = (
     ("fig6_camera", plot_camera),
     ("fig8_rewards", plot_rewards),
@@ -606,6 +664,7 @@ _FIGURES: tuple[tuple[str, Callable[[Path, list[Run]], list[Path]]], ...] = (
     ("fig11_generalisation", plot_generalisation),
     ("fig12_state_value", plot_state_value),
     ("fig13_q_values", plot_q_values),
+    (STARTS_FIGURE, plot_starts),
 )
 
 
@@ -623,7 +682,7 @@ def plot_all(results: Path) -> list[Path]:
         DqnRobotError: when ``results`` holds no runs at all.
     """
     results = Path(results)
-    runs = require_runs(results)
+    runs = analysed_runs(results)
     written: list[Path] = []
     for name, draw in _FIGURES:
         try:

@@ -1,8 +1,9 @@
-"""results/REPORT.md: the claims C1–C7 of SPEC §3 with their statistics and verdicts, figures,
-the protocol actually run and the config of every method.
+"""results/REPORT.md: the claims C1–C7 of SPEC §3 with their statistics and verdicts, the
+sections beyond the paper, figures, the protocol actually run and the config of every method.
 
-The claims are computed in :mod:`dqnrobot.analysis.claims`; this module only renders them and
-the runs' protocol as Markdown.
+The claims are computed in :mod:`dqnrobot.analysis.claims`, the sections beyond the paper in
+:mod:`dqnrobot.analysis.beyond`; this module renders them and the runs' protocol as Markdown. It
+reads the finished runs only, unless none has finished (:func:`.results.analysed_runs`).
 """
 
 from __future__ import annotations
@@ -14,16 +15,18 @@ import numpy as np
 import pandas as pd
 
 from dqnrobot.analysis import stats
+from dqnrobot.analysis.beyond import drops_section, starts_section
 from dqnrobot.analysis.claims import MEASURES, evaluate_claims, fmt, fmt_ci
 from dqnrobot.analysis.figures import ANALYSED_METHOD, FIGURE_NAMES, TEST_COURSE
 from dqnrobot.analysis.results import (
+    analysed_runs,
     atomic_write_text,
     load_evals,
     load_probe,
     method_label,
     methods_of,
-    require_runs,
 )
+from dqnrobot.analysis.starts import STARTS_FIGURE
 from dqnrobot.layout import Run
 
 
@@ -34,13 +37,32 @@ def _hms(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def _protocol_name(run: Run) -> str:
+    """The protocol file a run's config.json names; the defaults record none."""
+    name = run.meta.get("protocol")
+    return str(name) if name else "none (the defaults)"
+
+
+def _engine(run: Run) -> str:
+    """The engine a run's config.json records, with the precision and reason it gives, if any."""
+    engine = run.meta.get("engine") or {}
+    if not isinstance(engine, dict):
+        return str(engine)
+    extra = [str(engine[k]) for k in ("precision", "why") if engine.get(k)]
+    name = str(engine.get("name") or "not recorded")
+    return f"{name} ({': '.join(extra)})" if extra else name
+
+
 def _protocol_section(runs: list[Run], evals: pd.DataFrame) -> list[str]:
     lines = [
         "## Protocol actually run",
         "",
+        "From each run's config.json.",
+        "",
         "| method | seeds | finished | protocol | warm-up steps | steps between tests | tests "
-        "planned | tests run (min–max) | test step cap | total steps | version |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "planned | tests run (min–max) | test step cap | total steps | precision | engine "
+        "| version |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in methods_of(runs):
         rs = [r for r in runs if r.method == m]
@@ -59,10 +81,11 @@ def _protocol_section(runs: list[Run], evals: pd.DataFrame) -> list[str]:
         lines.append(
             f"| {method_label(m)} | {', '.join(str(r.seed) for r in rs)} | "
             f"{sum(r.done for r in rs)}/{len(rs)} | "
-            f"{', '.join(sorted({str(r.meta.get('protocol') or 'paper') for r in rs}))} | "
+            f"{', '.join(sorted({_protocol_name(r) for r in rs}))} | "
             f"{vals('warmup_steps')} | {vals('test_interval')} | {vals('num_tests')} | "
             f"{run_lo}–{run_hi} | {vals('test_max_steps')} | "
-            f"{', '.join(f'{t:,}' for t in sorted(total))} | "
+            f"{', '.join(f'{t:,}' for t in sorted(total))} | {vals('precision')} | "
+            f"{', '.join(sorted({_engine(r) for r in rs}))} | "
             f"{', '.join(sorted({str(r.meta.get('version', '?')) for r in rs}))} |"
         )
     lines += [
@@ -143,9 +166,9 @@ def _figures_section(results: Path) -> list[str]:
 def render_report(results: Path) -> str:
     """The report's markdown text (see :func:`write_report`)."""
     results = Path(results)
-    runs = require_runs(results)
+    runs = analysed_runs(results)
     evals = load_evals(runs)
-    claims = evaluate_claims(results)
+    claims = evaluate_claims(results, finished=any(r.done for r in runs))
     versions = sorted({str(r.meta.get("version", "?")) for r in runs})
     lines = [
         "# Replication report: Sasaki, Horiuchi & Kato (2017)",
@@ -195,6 +218,8 @@ def render_report(results: Path) -> str:
         ]
         lines += [f"- {d}" for d in c.details]
         lines += [f"- **verdict: {c.verdict}**", ""]
+    lines += starts_section(runs, (results / "figures" / f"{STARTS_FIGURE}.png").is_file())
+    lines += drops_section(runs)
     lines += _figures_section(results)
     lines += _protocol_section(runs, evals)
     lines += _config_section(runs)

@@ -58,6 +58,21 @@ def require_runs(results: Path, finished: bool = False) -> list[Run]:
     return runs
 
 
+def analysed_runs(results: Path) -> list[Run]:
+    """The runs the report and the figures analyse: the finished ones, or, while none has
+    finished yet, every run (a tree still training gets a report of what is there).
+
+    A run still training beside finished ones (a later method being added) is left out, so the
+    report of the finished runs does not change while it trains.
+
+    Raises:
+        DqnRobotError: when ``results`` holds no runs.
+    """
+    runs = require_runs(results)
+    done = [r for r in runs if r.done]
+    return done or runs
+
+
 def methods_of(runs: list[Run]) -> list[str]:
     """The method names of ``runs``, in display order (a, b, c, d, then the rest by name)."""
     names = {r.method for r in runs}
