@@ -1,4 +1,7 @@
-"""Shared test set-up."""
+"""Shared test set-up.
+
+The slowest tests carry the ``slow`` marker (pyproject.toml): ``pytest`` runs them, ``pytest -m
+"not slow"`` skips them."""
 
 from __future__ import annotations
 

@@ -3,7 +3,8 @@
 
 Usage: ``python ray_cluster_host.py HIDDEN PRIVATE``. With PRIVATE = 1 it first mounts an empty
 tmpfs over HIDDEN (in its own mount namespace: the nodes see that, the driver the real folder).
-Prints one JSON line (address, head and worker node ids, the worker node's raylet pid), then
+Both nodes listen on loopback only (127.0.0.1), without a dashboard. Prints one JSON line
+(address, head and worker node ids, the worker node's raylet pid), then
 obeys lines on stdin: ``remove`` (kill the worker node's processes), ``ls`` (a JSON list of the
 files the nodes see under HIDDEN); end of input shuts the cluster down.
 """
@@ -22,7 +23,9 @@ def main() -> None:
         subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(hidden)], check=True)
     from ray.cluster_utils import Cluster
 
-    node = {"num_cpus": 1, "object_store_memory": 80 << 20}
+    # Loopback only: the nodes' servers listen on 127.0.0.1, never on this machine's network
+    # address (RayParams keeps it as given; `ray start --node-ip-address 127.0.0.1` would not).
+    node = {"num_cpus": 1, "object_store_memory": 80 << 20, "node_ip_address": "127.0.0.1"}
     cluster = Cluster(
         initialize_head=True,
         head_node_args={**node, "include_dashboard": False},

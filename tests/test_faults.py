@@ -109,6 +109,7 @@ def _fill(folder: Path, leave: int) -> Path:
     return filler
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("leave", [1 << 20, 0], ids=["checkpoint", "full"])
 def test_a_full_disk_is_one_line_naming_the_file_and_a_rerun_resumes(
     small_disk: Path, whole: Path, leave: int

@@ -5,7 +5,13 @@ driver killed with SIGKILL, a run that fails only on the worker, a node that die
 Workers' disks are not shared: where the test may (root), the cluster runs in its own mount
 namespace with an empty tmpfs over the driver's folder, so a task that read or wrote the driver's
 results folder directly would find nothing there, and whatever it wrote there would be seen
-(the test asks the nodes what they see at the end). ~2 min on 2 cores.
+(the test asks the nodes what they see at the end). The nodes and the drivers listen on loopback
+only (tests/test_ray_loopback.py has the check).
+
+No wait has a fixed total: a wait fails only when nothing has moved (the results folder's files,
+the CPU time of the cluster's training tasks) for a stall period sized after this machine's pace
+(the time the same runs take on the local process pool), so a slow or loaded CPU only makes it
+longer. ~2 min on 2 cores.
 """
 
 from __future__ import annotations
@@ -31,10 +37,16 @@ from test_cli_errors import RING  # a valid course, put where only the driver ca
 from dqnrobot.experiment import store
 
 pytest.importorskip("ray")
+from test_ray_loopback import beyond_loopback, listeners  # noqa: E402 (it needs ray)
+
+pytestmark = pytest.mark.slow
 
 TINY = tiny(num_tests=3)
 SETS = as_sets(TINY)
 HOST = Path(__file__).with_name("ray_cluster_host.py")
+#: The least stall period (s): Ray's start-up (a driver connecting, a task's process starting)
+#: moves nothing that the watch sees, and does not follow the training's pace.
+STALL_MIN = 120
 
 
 def _env() -> dict[str, str]:
@@ -97,12 +109,26 @@ def cluster(base: Path) -> Iterator[Cluster]:
 
 
 @pytest.fixture(scope="module")
-def local(base: Path) -> Path:
-    """The same runs on the local process pool, one thread each, as the cluster's tasks run."""
+def reference(base: Path) -> tuple[Path, float]:
+    """The same runs on the local process pool, one thread each, as the cluster's tasks run; and
+    the seconds they took."""
     out = base / "local"
     cmd = [*CLI, "run", "method-d", "--seeds", "3", "--jobs", "2", "--out", str(out)]
+    t0 = time.monotonic()
     subprocess.run([*cmd, "--no-progress", *SETS], check=True, env=_env(), timeout=600)
-    return out
+    return out, time.monotonic() - t0
+
+
+@pytest.fixture(scope="module")
+def local(reference: tuple[Path, float]) -> Path:
+    return reference[0]
+
+
+@pytest.fixture(scope="module")
+def stall(reference: tuple[Path, float]) -> float:
+    """Seconds of nothing moving that mean a driver is stuck: as long as all the local runs took
+    (each run's tests come several times faster), and never less than STALL_MIN."""
+    return max(STALL_MIN, reference[1])
 
 
 def _driver(c: Cluster, out: Path, *args: str) -> list[str]:
@@ -121,12 +147,71 @@ def _digest(rdir: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(rdir.iterdir())}
 
 
-def _wait(proc: subprocess.Popen, done: Any, what: str, timeout: float = 300) -> None:
-    deadline = time.monotonic() + timeout
+def _cpu_seconds(pids: list[int]) -> int:
+    """The whole seconds of CPU time the processes ``pids`` have used."""
+    ticks = 0
+    for pid in pids:
+        try:
+            fields = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        ticks += int(fields[11]) + int(fields[12])  # utime, stime
+    return ticks // os.sysconf("SC_CLK_TCK")
+
+
+class Watch:
+    """What moves while a driver's runs advance: the files of its results folder (``out``) and
+    the CPU time of the cluster's training tasks. ``check`` fails once nothing has moved for
+    ``stall`` seconds; it never fails a run that is slow but going."""
+
+    def __init__(self, cluster: Cluster, out: Path, stall: float) -> None:
+        self.cluster, self.out, self.stall = cluster, out, stall
+        self.mark, self.since = self._mark(), time.monotonic()
+        self.looked = self.since
+
+    def _mark(self) -> tuple:
+        files = []
+        for p in self.out.rglob("*"):
+            try:
+                st = p.stat()
+            except OSError:  # replaced while we looked
+                continue
+            files.append((str(p), st.st_size, st.st_mtime_ns))
+        return tuple(sorted(files)), _cpu_seconds(_task_workers(self.cluster.proc.pid))
+
+    def check(self, what: str) -> None:
+        now = time.monotonic()
+        if now - self.looked < 1:  # a look walks /proc: once a second is enough
+            return
+        self.looked, mark = now, self._mark()
+        if mark != self.mark:
+            self.mark, self.since = mark, now
+        assert now - self.since < self.stall, f"no {what}: nothing moved in {self.stall:.0f} s"
+
+
+def _wait(proc: subprocess.Popen, done: Any, what: str, watch: Watch) -> None:
     while not done():
         assert proc.poll() is None, f"the driver ended before {what}: {proc.communicate()[1]}"
-        assert time.monotonic() < deadline, f"no {what} in {timeout} s"
+        watch.check(what)
         time.sleep(0.02)
+
+
+def _finish(proc: subprocess.Popen, watch: Watch) -> str:
+    """The driver's stderr once it has ended by itself (read all along: its pipe never fills)."""
+    while True:
+        try:
+            return proc.communicate(timeout=1)[1]
+        except subprocess.TimeoutExpired:
+            watch.check("end of the driver")
+
+
+def _run(cmd: list[str], watch: Watch) -> tuple[int, str]:
+    """Run a driver to its end: its exit status and stderr."""
+    proc = subprocess.Popen(
+        cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    err = _finish(proc, watch)
+    return proc.returncode, err
 
 
 def _task_workers(root: int) -> list[int]:
@@ -160,10 +245,19 @@ def _same_as_local(out: Path, local: Path, seeds: range) -> None:
         assert _evals(rdir) == _evals(ref), rdir
 
 
+def test_the_test_cluster_listens_on_loopback_only(cluster: Cluster) -> None:
+    assert cluster.address.startswith("127.0.0.1:"), cluster.address
+    seen = listeners(cluster.proc.pid)
+    # both nodes' servers were seen (the check would pass on a process that listens on nothing)
+    assert [n for _, n, _, _ in seen].count("raylet") >= 2 and "gcs_server" in str(seen), seen
+    assert beyond_loopback(cluster.proc.pid) == [], seen
+
+
 def test_a_killed_worker_process_is_sent_out_again_and_ends_as_a_local_run(
-    cluster: Cluster, local: Path
+    cluster: Cluster, local: Path, stall: float
 ) -> None:
     out = cluster.hidden / "worker-killed"
+    watch = Watch(cluster, out, stall)
     proc = subprocess.Popen(
         _driver(cluster, out, "method-d", "--seeds", "2"),
         env=_env(),
@@ -171,11 +265,13 @@ def test_a_killed_worker_process_is_sent_out_again_and_ends_as_a_local_run(
         text=True,
     )
     # A checkpoint has come back to the driver, and a task is training: kill its process.
-    _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint")
-    _wait(proc, lambda: _task_workers(cluster.proc.pid), "task process")
+    _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint", watch)
+    _wait(proc, lambda: _task_workers(cluster.proc.pid), "task process", watch)
+    # the driver connected, the tasks at work: still nothing listens beyond loopback
+    assert beyond_loopback(proc.pid, cluster.proc.pid) == []
     victim = _task_workers(cluster.proc.pid)[0]
     os.kill(victim, signal.SIGKILL)
-    err = proc.communicate(timeout=600)[1]
+    err = _finish(proc, watch)
     assert proc.returncode == 0, err
     lines = [ln for ln in err.splitlines() if "sent out again" in ln]
     assert len(lines) == 1, err
@@ -183,20 +279,15 @@ def test_a_killed_worker_process_is_sent_out_again_and_ends_as_a_local_run(
     assert "(retry 1 of 2)" in lines[0]
     _same_as_local(out, local, range(2))
     # the same command again: every run is finished and skipped
-    r = subprocess.run(
-        _driver(cluster, out, "method-d", "--seeds", "2"),
-        env=_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0 and r.stderr.count(": finished (") == 2, r.stderr
+    code, err = _run(_driver(cluster, out, "method-d", "--seeds", "2"), watch)
+    assert code == 0 and err.count(": finished (") == 2, err
 
 
 def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
-    cluster: Cluster, local: Path
+    cluster: Cluster, local: Path, stall: float
 ) -> None:
     out = cluster.hidden / "driver-killed"
+    watch = Watch(cluster, out, stall)
     cmd = _driver(cluster, out, "method-d", "--seeds", "3")
     proc = subprocess.Popen(cmd, env=_env(), stderr=subprocess.PIPE, text=True)
     runs = [out / "method-d" / f"seed-{s}" for s in range(3)]
@@ -206,7 +297,7 @@ def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
         started = [r for r in runs if (r / "checkpoint.pt").is_file() and r not in done]
         return bool(done) and bool(started)
 
-    _wait(proc, finished_and_resumable, "finished run beside an unfinished one")
+    _wait(proc, finished_and_resumable, "finished run beside an unfinished one", watch)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = {r: _digest(r) for r in runs if (r / "DONE").is_file()}
@@ -216,19 +307,19 @@ def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
         if r not in done and (r / "checkpoint.pt").is_file()
     }
 
-    r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    code, err = _run(cmd, watch)
+    assert code == 0, err
     for rdir in done:  # nothing finished is trained again
-        assert f"method-d {rdir.name.replace('-', ' ')}: finished (" in r.stderr
+        assert f"method-d {rdir.name.replace('-', ' ')}: finished (" in err
         assert _digest(rdir) == done[rdir]
     for rdir, test in held.items():  # each unfinished run goes on from the last checkpoint held
         key = f"method-d {rdir.name.replace('-', ' ')}"
-        assert f"{key}: resumed from its checkpoint of test {test} " in r.stderr, r.stderr
+        assert f"{key}: resumed from its checkpoint of test {test} " in err, err
     _same_as_local(out, local, range(3))
 
 
 def test_a_run_that_fails_only_on_the_worker_is_one_line_and_the_others_finish(
-    cluster: Cluster, local: Path
+    cluster: Cluster, local: Path, stall: float
 ) -> None:
     if not cluster.private:
         pytest.skip("needs a mount namespace (root) to hide a file from the nodes")
@@ -237,29 +328,26 @@ def test_a_run_that_fails_only_on_the_worker_is_one_line_and_the_others_finish(
     method = cluster.hidden / "ringed.toml"
     method.write_text(f'extends = "method-d"\ntrack = "{ring}"\n')
     out = cluster.hidden / "fails"
-    r = subprocess.run(
-        _driver(cluster, out, "method-d", str(method), "--seed", "0"),
-        env=_env(),
-        capture_output=True,
-        text=True,
-        timeout=600,
+    code, err = _run(
+        _driver(cluster, out, "method-d", str(method), "--seed", "0"), Watch(cluster, out, stall)
     )
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
+    assert code == 2, err
+    lines = err.strip().splitlines()
     failed = [ln for ln in lines if ln.startswith("ringed seed 0 failed: ")]
     assert len(failed) == 1, lines
     assert f"course file not found: {ring}" in failed[0] and "(on Ray node " in failed[0]
     assert lines[-1] == "error: 1 of 2 runs failed: ringed seed 0"
-    assert "Traceback" not in r.stderr
+    assert "Traceback" not in err
     _same_as_local(out, local, range(1))
     assert not (out / "ringed" / "seed-0" / "DONE").exists()
 
 
 def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
-    cluster: Cluster, local: Path
+    cluster: Cluster, local: Path, stall: float
 ) -> None:
     """Last in this module: the cluster has one node left afterwards."""
     out = cluster.hidden / "node-died"
+    watch = Watch(cluster, out, stall)
     proc = subprocess.Popen(
         _driver(cluster, out, "method-d", "--seeds", "2"),
         env=_env(),
@@ -268,12 +356,12 @@ def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
     )
     # A checkpoint has come back and a run trains on the worker node: freeze that run's process
     # (so that it cannot finish while the node goes down), then kill the node's processes.
-    _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint")
-    _wait(proc, lambda: _task_workers(cluster.worker_raylet), "task on the worker node")
+    _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint", watch)
+    _wait(proc, lambda: _task_workers(cluster.worker_raylet), "task on the worker node", watch)
     for pid in _task_workers(cluster.worker_raylet):
         os.kill(pid, signal.SIGSTOP)
     assert cluster.ask("remove") == "removed"
-    err = proc.communicate(timeout=600)[1]
+    err = _finish(proc, watch)
     print(err)
     assert proc.returncode == 0, err
     assert "Traceback" not in err and "ActorDiedError" not in err

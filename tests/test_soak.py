@@ -2,11 +2,14 @@
 moments, then a final rerun: every run's files equal those of an uninterrupted run, and no run
 that had finished was trained again.
 
-The moments: one kill in four comes at a random time after the runner started (mostly while it
-and its workers start up); the others come at a random time, up to 0.6 s, after this attempt's
-training first changed a result file (a CSV row, a checkpoint, DONE), so that every kill lands
-somewhere in the training, its writes included, and the soak advances between kills. ~1.5-2 min
-on 2 cores."""
+The moments follow this machine's pace, as the uninterrupted reference run shows it (its start-up
+to the first result file written, and the time between two checkpoints of a run), so that the
+kills land alike on a fast and on a slow CPU: 5 kills come at a random time while the runner and
+its workers start up; 10 at a random time, up to two checkpoint intervals, after this attempt's
+training first changed a result file (a CSV row, a checkpoint, DONE), so that they land anywhere
+in the training, its writes included; 5 at a random time, up to one interval, after this attempt
+wrote a checkpoint, so that the soak advances between kills and the next attempt resumes whatever
+the CPU's speed. ~1.5-2 min on 2 cores."""
 
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import random
 import signal
 import subprocess
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -34,7 +38,11 @@ TINY = tiny(
     # timed from the first write, land around checkpoints (test_resume.py resumes the probe)
     probe_starts=False,
 )
-KILLS = 20
+#: The kinds of moment, shuffled (see the module's docstring): their counts do not depend on luck.
+MOMENTS = ["start-up"] * 5 + ["training"] * 10 + ["checkpoint"] * 5
+KILLS = len(MOMENTS)
+#: Seconds without a result file written that mean the reference run is stuck.
+STALL = 300
 
 
 def _cmd(out: Path) -> list[str]:
@@ -86,22 +94,74 @@ def _progress(out: Path) -> tuple:
     return tuple(marks)
 
 
-def _wait_for_a_moment(proc: subprocess.Popen, out: Path, rng: random.Random) -> bool:
-    """Wait for a random moment of this attempt; False when the runner ended by itself first."""
-    if rng.random() < 0.25:
-        moment = time.monotonic() + rng.uniform(0.0, 3.0)
-    else:
-        start, moment = _progress(out), None
-        while moment is None:
-            if proc.poll() is not None:
-                return False
-            if _progress(out) != start:
-                moment = time.monotonic() + rng.uniform(0.0, 0.6)
+def _checkpoints(out: Path) -> dict[str, int]:
+    """{run folder: its checkpoint's mtime} of the runs that have one now."""
+    marks = {}
+    for rdir in _runs(out):
+        try:
+            marks[str(rdir)] = (rdir / "checkpoint.pt").stat().st_mtime_ns
+        except OSError:
+            continue
+    return marks
+
+
+@dataclass
+class Pace:
+    """This machine's pace, as an uninterrupted run of the soak's command shows it."""
+
+    start_up: float  # seconds from the runner's start to its first result file written
+    interval: float  # seconds between two checkpoints of a run (the median)
+
+
+def _reference(out: Path, log: Path) -> Pace:
+    """Run the soak's command uninterrupted into ``out``, watching how fast it goes."""
+    t0 = last = time.monotonic()
+    start_up, marks = None, _progress(out)
+    seen: dict[str, list[int]] = {}  # run -> the mtimes of its checkpoints, as they come
+    with open(log, "w") as err:
+        proc = subprocess.Popen(_cmd(out), env=_env(), stdout=err, stderr=err)
+        while proc.poll() is None:
+            now = time.monotonic()
+            if _progress(out) != marks:
+                marks, last = _progress(out), now
+                start_up = now - t0 if start_up is None else start_up
+            # a generous stall, not a total: it trains as slowly as the CPU makes it
+            assert now - last < STALL, f"the reference run wrote nothing in {STALL} s"
+            for rdir, mtime in _checkpoints(out).items():
+                if mtime not in seen.setdefault(rdir, []):
+                    seen[rdir].append(mtime)
             time.sleep(0.01)
-    while time.monotonic() < moment:
+    assert proc.returncode == 0, log.read_text()
+    gaps = sorted((b - a) / 1e9 for m in seen.values() for a, b in zip(m, m[1:], strict=False))
+    assert start_up is not None and gaps, f"no checkpoints seen coming: {seen}"
+    return Pace(start_up=start_up, interval=gaps[len(gaps) // 2])
+
+
+def _wait_for_a_moment(proc: subprocess.Popen, out: Path, kind: str, u: float, pace: Pace) -> bool:
+    """Wait for a moment of this attempt of the kind given (``u`` in [0, 1) picks where in its
+    window); False when the runner ended by itself first."""
+    now = time.monotonic()
+    start, checkpoints = _progress(out), _checkpoints(out)
+    # start-up: within 1.5 start-ups of the reference run (the others: once their event is seen)
+    moment = now + u * 1.5 * pace.start_up if kind == "start-up" else None
+    trained = False
+    while moment is None or now < moment:
         if proc.poll() is not None:
             return False
+        if not trained and _progress(out) != start:  # this attempt's first result file written
+            trained = True
+            if kind == "training":
+                moment = now + u * 2 * pace.interval
+            elif kind == "start-up":  # its training began first: kill it near that start
+                moment = min(moment, now + u * pace.interval)
+        if (
+            kind == "checkpoint"
+            and moment is None
+            and any(checkpoints.get(r) != m for r, m in _checkpoints(out).items())
+        ):  # this attempt wrote a checkpoint
+            moment = now + u * pace.interval
         time.sleep(0.01)
+        now = time.monotonic()
     return proc.poll() is None
 
 
@@ -114,23 +174,26 @@ def _digest(rdir: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(rdir.iterdir())}
 
 
+@pytest.mark.slow
 def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
     tmp_path: Path,
 ) -> None:
     whole = tmp_path / "whole"
-    subprocess.run(_cmd(whole), check=True, env=_env(), capture_output=True, timeout=600)
+    pace = _reference(whole, tmp_path / "whole.err")
 
     out = tmp_path / "soak"
     rng = random.Random(16)
+    moments = list(MOMENTS)
+    rng.shuffle(moments)
     kills = resumes = 0
     finished: dict[Path, dict[str, str]] = {}  # run -> its files when first seen finished
     attempts = 0
-    while kills < KILLS:
+    for kind in moments:
         attempts += 1
         log = tmp_path / f"attempt-{attempts}.err"
         with open(log, "w") as err:
             proc = subprocess.Popen(_cmd(out), env=_env(), stderr=err)
-            if _wait_for_a_moment(proc, out, rng):
+            if _wait_for_a_moment(proc, out, kind, rng.random(), pace):
                 kids = _children(proc.pid)
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
@@ -156,6 +219,7 @@ def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
     skipped = r.stderr.count(": finished (")
     print(
         f"soak: {kills} kills in {attempts} attempts, {resumes} resumes, "
+        f"pace: start-up {pace.start_up:.2f} s, {pace.interval:.2f} s between checkpoints, "
         f"{len(finished)} runs finished during the kills ({skipped} skipped by the final rerun), "
         f"{len(_runs(out))} runs checked"
     )

@@ -8,7 +8,10 @@ the next command, from the last checkpoint it received.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import ipaddress
+import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +36,84 @@ _FINAL_ORDER = (*_SYNC_ORDER, layout.MODEL_PT, layout.TARGET_PT, layout.DONE)
 #: How often a run whose worker process or node died is sent out again, from the last checkpoint
 #: the driver received, before it is reported as failed (an error of the run itself is not).
 RAY_RETRIES = 2
+
+#: The one address a Ray instance this project starts itself listens on: loopback, never this
+#: machine's network address (where its GCS, raylet and workers could be reached from outside).
+LOOPBACK = "127.0.0.1"
+#: Ray's own switch for a Ray of this machine only (read when ray is imported; made for Windows
+#: and macOS). Off, Ray keeps a node address of 127.0.0.1 instead of turning it into this
+#: machine's network address (``services.resolve_ip_for_localhost``).
+_RAY_CLUSTER_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+@contextmanager
+def _this_machine_only() -> Iterator[None]:
+    """Ray as a Ray of this machine only while it starts or connects (``_RAY_CLUSTER_ENV``)."""
+    from ray._private import ray_constants
+
+    before = os.environ.get(_RAY_CLUSTER_ENV), ray_constants.ENABLE_RAY_CLUSTER
+    # For this process (ray is imported already) and for the Ray processes it starts.
+    os.environ[_RAY_CLUSTER_ENV], ray_constants.ENABLE_RAY_CLUSTER = "0", False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = before[1]
+        if before[0] is None:
+            os.environ.pop(_RAY_CLUSTER_ENV, None)
+        else:
+            os.environ[_RAY_CLUSTER_ENV] = before[0]
+
+
+def _on_loopback(address: str) -> bool:
+    host = address.split("://")[-1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def init(address: str | None) -> bool:
+    """Connect this process to Ray, unless it is already.
+
+    Args:
+        address: the cluster's address for ``ray.init``; None: the one in ``RAY_ADDRESS``, else
+            (or ``"local"``) a new local Ray instance of this machine only, on loopback. A
+            cluster on loopback (127.0.0.1:port) is reached there, not through this machine's
+            network address (Ray's default, which a cluster on loopback does not answer).
+
+    Returns:
+        Whether it connected here (the caller then shuts Ray down).
+
+    Raises:
+        DqnRobotError: the local Ray instance did not stay on loopback.
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or "local"
+    if address != "local":
+        with _this_machine_only() if _on_loopback(address) else nullcontext():
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        return True
+    with _this_machine_only():
+        # "local": a new instance, never one whose address a stray `ray start` left in /tmp/ray.
+        ray.init(
+            address="local",
+            _node_ip_address=LOOPBACK,
+            include_dashboard=False,
+            log_to_driver=False,
+        )
+    node = ray.util.get_node_ip_address()
+    if node != LOOPBACK:
+        ray.shutdown()
+        raise DqnRobotError(
+            f"the local Ray instance took the node address {node}, not {LOOPBACK}: "
+            f"start a Ray cluster yourself and pass its --address"
+        )
+    return True
 
 
 def _read_files(rdir: Path, names: Sequence[str]) -> dict[str, bytes]:
@@ -108,8 +189,8 @@ def run(
     Args:
         todo: the runs to train (at least one).
         protocol: the protocol overlay the runs were configured with, or None.
-        address: the cluster's address for ``ray.init`` (None: a local one, or the one this
-            process is already connected to).
+        address: the cluster's address for ``ray.init`` (None: the one this process is already
+            connected to, or as ``init`` says: a local one on loopback).
         jobs: runs at a time, or None.
         progress: draw a progress bar per run.
 
@@ -117,16 +198,15 @@ def run(
         {run key: why} of the runs that failed.
 
     Raises:
-        DqnRobotError: the cluster lost the driver's own node.
+        DqnRobotError: the cluster lost the driver's own node, or a local Ray instance did not
+            stay on loopback.
     """
     import ray
     import ray.exceptions
     from ray.util.queue import Empty, Queue
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    started_here = not ray.is_initialized()
-    if started_here:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    started_here = init(address)
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         # jobs at a time over the cluster's CPUs; by default every run at once.
