@@ -53,11 +53,11 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[Job], 
         if rdir.exists() and force:
             aside.append(rdir)
         else:
-            # "auto" is the precision a run already began with (the worker decides a new one's)
-            config = pin_precision(config, rdir)
             # A finished run counts as done only for the config it ran: a quick run in the same
-            # folder must not stand in for the paper's protocol.
-            why = store.config_mismatch(rdir, config.to_dict(), seed)
+            # folder must not stand in for the paper's protocol. "auto" is the precision a run
+            # already began with (the worker pins it again, and decides a new run's).
+            pinned = pin_precision(config, rdir)
+            why = store.config_mismatch(rdir, pinned.to_dict(), seed)
             if why:
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
             if layout.is_done(rdir):
