@@ -1,9 +1,12 @@
 """REPORT.md's sections beyond the paper's claims C1–C7: the start dependency of the paper's
-one-start measure and (d)'s late drops (§7), from the probe files.
+one-start measure and (d)'s late drops (§7), from the probe files; and the methods beyond the
+paper, (f) Profit Sharing only early and (g) reuse judged on the probe, against (b)–(d).
 
 The per-run numbers come from :mod:`dqnrobot.analysis.starts`; here they are reduced across seeds
 (the unit, as for the claims: bootstrap CI of the mean over seeds, :mod:`.stats`) and rendered.
-Only runs with a probe.csv count; the report passes its (finished) runs.
+Only runs with a probe.csv count in the first two; (f) and (g) are tested by the claims' rules
+and margin (:mod:`.claims`) on the probe where every compared run has one. The report passes its
+(finished) runs.
 """
 
 from __future__ import annotations
@@ -14,7 +17,17 @@ import numpy as np
 import pandas as pd
 
 from dqnrobot.analysis import stats
-from dqnrobot.analysis.claims import fmt, fmt_ci
+from dqnrobot.analysis.claims import (
+    FAR_REWARD,
+    REWARD_MARGIN_SHARE,
+    SHARE_MARGIN,
+    _num_tests,
+    _test_max_steps,
+    early_window,
+    fmt,
+    fmt_ci,
+    late_window,
+)
 from dqnrobot.analysis.results import (
     load_evals,
     load_probe,
@@ -260,4 +273,222 @@ def drops_section(runs: list[Run]) -> list[str]:
         total, seeds = sum(int(h.sum()) for h in hits), sum(bool(h.any()) for h in hits)
         parts.append(f"{name} {total} (in {seeds} of {len(hits)} seeds)")
     lines += ["", f"Drops in tests {wtext}: {'; '.join(parts)}.", ""]
+    return lines
+
+
+# --- method-f and method-g ---------------------------------------------------------------------
+
+#: The methods beyond the paper this section tests, and those they are compared with.
+F, G = "method-f", "method-g"
+B, C, D = "method-b", "method-c", "method-d"
+
+
+
+def _short(method: str) -> str:
+    """``(f)`` for ``method-f``: the letter the section's tables name a method by."""
+    return f"({method.removeprefix('method-')})"
+
+
+def _label(method: str) -> str:
+    return method_label(method)
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One comparison of the section: X − Y of the mean test reward over ``window``, tested by
+    ``kind`` ("superiority": C1–C3's rule, "equivalence": C4's)."""
+
+    text: str
+    x: str
+    y: str
+    window: tuple[int, int] | None
+    kind: str
+
+
+def _by_seed(
+    scores: pd.DataFrame, method: str, window: tuple[int, int] | None, column: str = "reward"
+) -> dict[int, float]:
+    """{seed: mean of ``column`` over the tests in ``window``} of ``method`` (as claims.per_seed,
+    with the seeds kept)."""
+    d = scores[scores["method"] == method]
+    if window is not None:
+        d = d[(d["test_number"] >= window[0]) & (d["test_number"] <= window[1])]
+    return {int(s): float(v) for s, v in d.groupby("seed")[column].mean().items()}
+
+
+def _compare(
+    scores: pd.DataFrame, h: Hypothesis, margin: float
+) -> tuple[stats.Comparison, str, list[int], list[int]]:
+    """(comparison, verdict, seeds of X, seeds of Y) of ``h`` on ``scores``, by the claims'
+    rules: unpaired over seeds, bootstrap CI of the difference of means, P(X > Y)."""
+    x, y = _by_seed(scores, h.x, h.window), _by_seed(scores, h.y, h.window)
+    c = stats.compare(list(x.values()), list(y.values()))
+    rule = stats.equivalence_verdict if h.kind == "equivalence" else stats.superiority_verdict
+    return c, rule(c, margin), sorted(x), sorted(y)
+
+
+def _window_text(window: tuple[int, int] | None, n: int) -> str:
+    return f"1–{n} (all)" if window is None else f"{window[0]}–{window[1]}"
+
+
+def _hypotheses_table(
+    hyps: list[Hypothesis],
+    scores: pd.DataFrame,
+    evals: pd.DataFrame | None,
+    margin: float,
+    n: int,
+) -> list[str]:
+    """The rows of one set of hypotheses; ``evals``: the paper's one-start measure beside the
+    probe's (None where the section rests on the one-start measure itself)."""
+    lines = [
+        "| hypothesis | tests | statistic | rule | estimate | 95 % CI | P(X > Y) | means X; Y "
+        "| seeds | verdict | the paper's one-start measure |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for h in hyps:
+        c, verdict, sx, sy = _compare(scores, h, margin)
+        paper = "(the measure itself)"
+        if evals is not None:
+            p, pv, _, _ = _compare(evals, h, margin)
+            paper = f"{fmt(p.estimate)}, CI {fmt_ci(p.ci)}, P = {fmt(p.p_improvement, 2)} -> {pv}"
+        rule = "equivalence (C4's)" if h.kind == "equivalence" else "superiority (C1–C3's)"
+        lines.append(
+            f"| {h.text} | {_window_text(h.window, n)} | {_short(h.x)} − {_short(h.y)} | {rule} | "
+            f"{fmt(c.estimate)} | {fmt_ci(c.ci)} | {fmt(c.p_improvement, 2)} | "
+            f"{fmt(c.mean_x)}; {fmt(c.mean_y)} | {_seeds(sx)} vs {_seeds(sy)} | **{verdict}** | "
+            f"{paper} |"
+        )
+    return lines
+
+
+def _reuse_lines(evals: pd.DataFrame, n: int) -> list[str]:
+    """Best-target reuses per run (evals.csv's ``reuse_fired``) of (c) and (g), and (c) − (g)."""
+    counts = {
+        m: {
+            int(s): float(v)
+            for s, v in evals[evals["method"] == m].groupby("seed")["reuse_fired"].sum().items()
+        }
+        for m in (C, G)
+    }
+    margin = SHARE_MARGIN * n
+    lines = [
+        "| method | best-target reuses per run, mean [95 % CI] | per seed | seeds |",
+        "|---|---|---|---|",
+    ]
+    for m in (C, G):
+        e = Estimate.of(counts[m])
+        per = ", ".join(f"{s}: {int(v)}" for s, v in sorted(counts[m].items())) or "none"
+        lines.append(f"| {_label(m)} | {e.cell(1)} | {per} | {_seeds(e.seeds)} |")
+    c = stats.compare(list(counts[C].values()), list(counts[G].values()))
+    verdict = stats.superiority_verdict(c, margin)
+    tests = {len(g) for _, g in evals[evals["method"].isin((C, G))].groupby(["method", "seed"])}
+    lines += [
+        "",
+        f"(g) reuses less often than (c), (c) − (g) reuses per run: {fmt(c.estimate)} "
+        f"(95 % CI {fmt_ci(c.ci)}, P = {fmt(c.p_improvement, 2)}, seeds "
+        f"{_seeds(sorted(counts[C]))} vs {_seeds(sorted(counts[G]))}; superiority, margin "
+        f"{fmt(margin, 0)} reuses = {SHARE_MARGIN:.0%} of the {n} tests as for C5's shares) -> "
+        f"**{verdict}**. Tests per run: {', '.join(map(str, sorted(tests))) or 'none'}.",
+    ]
+    return lines
+
+
+def methods_section(runs: list[Run]) -> list[str]:
+    """ "Beyond the paper: Profit Sharing only early (method-f) and reuse judged on the probe
+    (method-g)" (issue 28, item 2): each against the paper's methods it changes, by the claims'
+    rules and margin, on the probe's measure (as C1–C4) with the paper's one-start measure beside.
+
+    Args:
+        runs: the report's runs (:func:`.results.analysed_runs`: the finished ones).
+    """
+    lines = [
+        "## Beyond the paper: Profit Sharing only early (method-f) and reuse judged on the probe "
+        "(method-g)",
+        "",
+    ]
+    present = set(methods_of(runs))
+    if not present & {F, G}:
+        return lines + [
+            f"No run of {F} or {G} is analysed (the report counts the finished runs): nothing "
+            "to compare yet.",
+            "",
+        ]
+    runs = [r for r in runs if r.method in (B, C, D, F, G)]
+    evals = load_evals(runs)
+    probed = probed_runs(runs)
+    on_probe = len(probed) == len(runs)
+    scores = probe_scores(load_probe(runs)) if on_probe else evals
+    beside = evals if on_probe else None
+    measure = (
+        "the probe's mean reward per test over the starts that need no reversing (probe.csv), "
+        "as C1–C4, with the paper's one-start measure (evals.csv) in the last column"
+        if on_probe
+        else "the paper's one-start measure (evals.csv): not every run has a probe.csv"
+    )
+    lines += [
+        "Not claims of the paper: (f) is (d) with Profit Sharing switched off after test "
+        "`ps_until_test`, the paper's own future work (§6.1.2); (g) is (c) whose best-target "
+        "reuse judges a drop on the probe's mean over the starts that need no reversing instead "
+        "of the paper's one random start. Each hypothesis is a difference X − Y of the mean test "
+        f"reward per run, on {measure}. The rules are the claims': seeds are the unit, unpaired "
+        f"as in C1–C4 (percentile bootstrap, {stats.N_RESAMPLES:,} resamples, of the difference "
+        "of means; P(X > Y) over seed pairs); superiority (C1–C3's rule): supported if the 95 % "
+        f"CI lies above 0 and P(X > Y) >= {stats.MIN_PROB_IMPROVEMENT}, not supported if it lies "
+        "below the margin; equivalence (C4's rule): supported if the whole CI lies within ± the "
+        "margin, not supported if wholly outside; otherwise, and with fewer than "
+        f"{stats.MIN_SEEDS} seeds on a side, inconclusive. The margin is "
+        f"{REWARD_MARGIN_SHARE:.0%} of the best possible test reward. Seeds: how many "
+        "(which) of each side.",
+        "",
+    ]
+    if F in present:
+        n = _num_tests(runs, (C, D, F))
+        margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (C, D, F))
+        early, late = early_window(n), late_window(n)
+        ps = sorted({int(r.config.get("ps_until_test", 0)) for r in runs if r.method == F})
+        hyps = [
+            Hypothesis("(f) keeps (d)'s early gain: (f) ≈ (d)", F, D, early, "equivalence"),
+            Hypothesis("(f) rises faster than (c), as (d) does (C3)", F, C, early, "superiority"),
+            Hypothesis("(f) loses (d)'s late cost: (f) > (d)", F, D, late, "superiority"),
+            Hypothesis("(f) performs about like (c) late (C4)", F, C, late, "equivalence"),
+            Hypothesis("(f) does better than (c) late", F, C, late, "superiority"),
+        ]
+        lines += [
+            f"### {method_label(F)}",
+            "",
+            f"Profit Sharing is on up to test {', '.join(map(str, ps))} of {n}. §6.1.2 hopes "
+            "that Profit Sharing only early keeps (d)'s early gain and loses its cost later: "
+            f"early (C3's tests {early[0]}–{early[1]}) (f) ≈ (d) and (f) > (c); late (C4's tests "
+            f"{late[0]}–{late[1]}) (f) > (d), and (f) ≥ (c), which no rule of the claims tests "
+            "as such: it holds within the margin where (f) ≈ (c) or (f) > (c) is supported. "
+            f"Margin {fmt(margin, 0)}.",
+            "",
+            *_hypotheses_table(hyps, scores, beside, margin, n),
+            "",
+        ]
+    else:
+        lines += [f"No run of {F} is analysed.", ""]
+    if G in present:
+        n = _num_tests(runs, (B, C, G))
+        margin = REWARD_MARGIN_SHARE * FAR_REWARD * _test_max_steps(runs, (B, C, G))
+        hyps = [
+            Hypothesis("(g) learns better than (c)", G, C, None, "superiority"),
+            Hypothesis("(g) learns better than (b) (C2 for (g))", G, B, None, "superiority"),
+        ]
+        lines += [
+            f"### {_label(G)}",
+            "",
+            "Over the whole run, does judging the drop on the probe instead of one random start "
+            "make best-target reuse pay, and does it stop (c)'s lock-on, reuse firing test "
+            f"after test in a run? Margin {fmt(margin, 0)}.",
+            "",
+            *_hypotheses_table(hyps, scores, beside, margin, n),
+            "",
+            "How often best-target reuse fired (evals.csv's `reuse_fired`, one per test):",
+            "",
+            *_reuse_lines(evals, n),
+            "",
+        ]
+    else:
+        lines += [f"No run of {G} is analysed.", ""]
     return lines

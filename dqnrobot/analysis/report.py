@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from dqnrobot.analysis import stats
-from dqnrobot.analysis.beyond import drops_section, starts_section
+from dqnrobot.analysis.beyond import drops_section, methods_section, starts_section
 from dqnrobot.analysis.claims import MEASURES, evaluate_claims, fmt, fmt_ci
 from dqnrobot.analysis.figures import ANALYSED_METHOD, FIGURE_NAMES, TEST_COURSE
 from dqnrobot.analysis.results import (
@@ -220,6 +220,7 @@ def render_report(results: Path) -> str:
         lines += [f"- **verdict: {c.verdict}**", ""]
     lines += starts_section(runs, (results / "figures" / f"{STARTS_FIGURE}.png").is_file())
     lines += drops_section(runs)
+    lines += methods_section(runs)
     lines += _figures_section(results)
     lines += _protocol_section(runs, evals)
     lines += _config_section(runs)

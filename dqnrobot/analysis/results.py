@@ -39,11 +39,13 @@ METHOD_LABELS = {
     "method-d": "(d) best-target reuse + Profit Sharing",
     "method-e": "(e) (d) + Double DQN",
     "method-f": "(f) (d), Profit Sharing only early",
+    "method-g": "(g) (c), reuse judged on the probe",
 }
 
 
 def method_label(method: str) -> str:
-    """The display name of a method folder: the paper's wording for a–f, else the folder name."""
+    """The display name of a method folder: the paper's wording for a–d, ours for e–g, else
+    the folder name."""
     return METHOD_LABELS.get(method, method)
 
 
