@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH := torch==2.13.0
 
-.PHONY: install test lint format bench reproduce reproduce-quick studies
+.PHONY: install test lint format bench reproduce reproduce-beyond reproduce-quick studies
 
 install: $(STAMP)
 
@@ -40,6 +40,16 @@ reproduce: install
 	$(RUN) run $(METHODS) --seeds 5 --out $(PAPER)
 	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results $(PAPER) || exit 1; done
 	$(RUN) evaluate method-d --track concave --results $(PAPER)
+	$(RUN) publish $(PAPER)
+	$(RUN) plot --results $(PAPER)
+	$(RUN) report --results $(PAPER)
+
+# Beyond the paper (issue 28): method-f (Profit Sharing only early) and method-g (reuse judged on
+# the probe) at the paper's protocol, into results/paper/ beside (a)-(d); the report compares
+# them with (b)-(d) ("Beyond the paper" sections). Resumable like `reproduce`.
+BEYOND := method-f method-g
+reproduce-beyond: install
+	$(RUN) run $(BEYOND) --seeds 5 --out $(PAPER)
 	$(RUN) publish $(PAPER)
 	$(RUN) plot --results $(PAPER)
 	$(RUN) report --results $(PAPER)

@@ -20,7 +20,7 @@ from dqnrobot.world.physics import FORWARD, TURN_LEFT
 
 
 def test_defaults_are_the_decided_values() -> None:
-    # issue 14: where the paper is silent, its likely software (README, "Paper -> code")
+    # issue 14: where the paper is silent, its likely software (docs/paper.md)
     c = load_config("method-b")
     assert (c.far_distance, c.collision_terminal, c.restart_heading) == (0.12, True, "four")
     assert (c.center_line, c.camera_noise, c.actuator_noise) == (True, 0.0, 0.0)

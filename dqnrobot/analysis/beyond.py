@@ -283,7 +283,6 @@ F, G = "method-f", "method-g"
 B, C, D = "method-b", "method-c", "method-d"
 
 
-
 def _short(method: str) -> str:
     """``(f)`` for ``method-f``: the letter the section's tables name a method by."""
     return f"({method.removeprefix('method-')})"

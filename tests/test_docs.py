@@ -1,0 +1,380 @@
+"""The docs cannot go stale silently (issue 26).
+
+- The README's verdict table is the summary of ``results/paper/REPORT.md`` (which ``dqnrobot
+  report`` writes and ``tests/test_published_results.py`` regenerates), row by row, rounded as
+  the README prints it.
+- Every "estimate [low, high]" quoted in the README, ``docs/`` or the studies' READMEs is one that
+  REPORT.md or a STUDY.md prints (or one this file computes with the report's own functions), at
+  the README's rounding.
+- The few other numbers the prose quotes from the results files (the collapsed (c) seed 0, the
+  era study's reuse test by test, the wall time, the runs the era study shares with the paper's
+  protocol) are recomputed from the committed files.
+- Every file path, ``dqnrobot`` command and method named in README.md and ``docs/`` exists.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from functools import cache
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import typer.main
+
+from dqnrobot.analysis import claims, stats
+from dqnrobot.analysis.results import load_evals, require_runs
+from dqnrobot.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+README = REPO / "README.md"
+REPORT = REPO / "results/paper/REPORT.md"
+STUDIES = REPO / "results/studies"
+PAPER_METHODS = ("method-a", "method-b", "method-c", "method-d")
+
+DOCS = [
+    README,
+    *sorted((REPO / "docs").glob("*.md")),
+    *sorted((REPO / "docs/choices").glob("*.md")),
+]
+#: Files whose quoted intervals must come from a report (the docs and the studies' prose).
+QUOTING = [*DOCS, STUDIES / "README.md", *sorted(STUDIES.glob("*/README.md"))]
+
+
+# --- numbers as the reports and the prose print them ---------------------------------------------
+
+NUM = r"[+\-−]?\d[\d,]*(?:\.\d+)?"
+TRIPLE = re.compile(rf"({NUM}) \[({NUM}), ({NUM})\]")
+
+
+def _value(text: str) -> float:
+    return float(text.replace("−", "-").replace(",", "").replace("+", ""))
+
+
+def _decimals(text: str) -> int:
+    return len(text.split(".")[1]) if "." in text else 0
+
+
+def _matches(quoted: str, printed: str) -> bool:
+    """``quoted`` is ``printed`` rounded to ``quoted``'s decimals (either way at a half, as the
+    printed value is itself rounded)."""
+    d = _decimals(quoted)
+    return d <= _decimals(printed) and abs(_value(quoted) - _value(printed)) <= 0.5 * 10**-d + 1e-9
+
+
+def _same_triple(quoted: tuple[str, ...], printed: tuple[str, ...]) -> bool:
+    return all(_matches(q, p) for q, p in zip(quoted, printed, strict=True))
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+@cache
+def _report_summary() -> dict[str, dict[str, str]]:
+    """REPORT.md's summary table, by claim, plus each claim's one-start line ("the paper's
+    measure ... : E (95 % CI [L, H], P = p) -> verdict")."""
+    text = REPORT.read_text()
+    summary = text.split("\n## Summary\n", 1)[1].split("\n## ", 1)[0]
+    detail = text.split("\n## Claims in detail\n", 1)[1].split("\n## ", 1)[0]
+    rows: dict[str, dict[str, str]] = {}
+    for line in summary.splitlines():
+        c = _cells(line)
+        if len(c) == 8 and re.fullmatch(r"C\d", c[0]):
+            lo, hi = re.fullmatch(rf"\[({NUM}), ({NUM})\]", c[4]).groups()
+            verdict = c[7].strip("*")
+            rows[c[0]] = dict(est=c[3], lo=lo, hi=hi, p=c[5], seeds=c[6], verdict=verdict)
+    for section in re.split(r"\n### ", detail)[1:]:
+        claim = section.split(":", 1)[0]
+        m = re.search(
+            rf"the paper's measure \(one test run per test from a random start\): ({NUM}) "
+            rf"\(95 % CI \[({NUM}), ({NUM})\], P = ([\d.]+)\) -> ([a-z ]+)",
+            section,
+        )
+        if m and claim in rows:
+            rows[claim]["one_start"] = m.groups()
+    return rows
+
+
+@cache
+def _c4_without_c_seed_0() -> stats.Comparison:
+    """C4's statistic with (c)'s seed 0 left out, by the report's own functions."""
+    runs = [r for r in require_runs(REPO / "results/paper", True) if r.method in PAPER_METHODS]
+    scores, measure = claims.test_scores(runs, load_evals(runs))
+    assert measure == "probe"
+    scores = scores[~((scores["method"] == "method-c") & (scores["seed"] == 0))]
+    w = claims.late_window(50)
+    return stats.compare(
+        claims.per_seed(scores, "method-d", window=w), claims.per_seed(scores, "method-c", window=w)
+    )
+
+
+@cache
+def _printed_triples() -> list[tuple[str, str, str]]:
+    """Every "E [L, H]" that REPORT.md and the STUDY.md files print, and the one computed here."""
+    out: list[tuple[str, str, str]] = []
+    for path in [REPORT, *sorted(STUDIES.glob("*/STUDY.md"))]:
+        text = path.read_text()
+        out += TRIPLE.findall(text)
+        # The detail lines print "estimate E, 95 % CI [L, H]" and "E (95 % CI [L, H]".
+        out += re.findall(rf"({NUM}),? \(?95 % CI \[({NUM}), ({NUM})\]", text)
+        out += re.findall(rf"mean ({NUM}) \(95 % CI \[({NUM}), ({NUM})\]", text)
+    c = _c4_without_c_seed_0()
+    out.append(tuple(f"{v:.1f}" for v in (c.estimate, *c.ci)))
+    return out
+
+
+# --- the README's verdict table ------------------------------------------------------------------
+
+
+def _readme_table() -> dict[str, list[str]]:
+    lines = README.read_text().splitlines()
+    start = next(i for i, s in enumerate(lines) if s.startswith("<!-- verdicts:"))
+    rows = {}
+    for line in lines[start + 1 :]:
+        if not line.startswith("|"):
+            break
+        c = _cells(line)
+        if re.match(r"C\d ", c[0]):
+            rows[c[0].split()[0]] = c
+    return rows
+
+
+def test_the_readme_verdict_table_is_reports_summary() -> None:
+    report, readme = _report_summary(), _readme_table()
+    assert set(readme) == set(report) == {f"C{i}" for i in range(1, 8)}
+    for claim, row in readme.items():
+        want = report[claim]
+        m = re.fullmatch(rf"({NUM}) \[({NUM}), ({NUM})\]", row[2])
+        assert m, f"{claim}: {row[2]!r} is not 'estimate [low, high]'"
+        assert _same_triple(m.groups(), (want["est"], want["lo"], want["hi"])), (claim, row[2])
+        assert row[3] == want["p"], claim
+        assert row[4] == want["seeds"], claim
+        assert row[5] == want["verdict"], claim
+        if "one_start" in want:
+            est, lo, hi, p, verdict = want["one_start"]
+            m = re.fullmatch(rf"({NUM}) \[({NUM}), ({NUM})\], P ([\d.]+), ([a-z ]+)", row[6])
+            assert m, f"{claim}: {row[6]!r}"
+            assert _same_triple(m.groups()[:3], (est, lo, hi)), (claim, row[6])
+            assert (m.group(4), m.group(5)) == (p, verdict), claim
+        else:
+            assert row[6] == "—", claim
+
+
+def test_the_c4_reading_without_cs_seed_0_is_what_the_readme_says() -> None:
+    c = _c4_without_c_seed_0()
+    quoted = f"+{c.estimate:.1f} [{c.ci[0]:.1f}, {c.ci[1]:.1f}], {c.n_x} vs {c.n_y} seeds"
+    assert quoted in _flat(README)
+    assert stats.equivalence_verdict(c, 300.0) == "inconclusive"
+
+
+@pytest.mark.parametrize("doc", QUOTING, ids=lambda p: str(p.relative_to(REPO)))
+def test_every_quoted_interval_is_printed_by_a_report(doc: Path) -> None:
+    printed = _printed_triples()
+    text = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+    missing = [
+        " ".join(q) for q in TRIPLE.findall(text) if not any(_same_triple(q, p) for p in printed)
+    ]
+    assert not missing, f"{doc.name} quotes intervals no report prints: {missing}"
+
+
+# --- the other numbers the prose quotes ----------------------------------------------------------
+
+
+def _flat(path: Path) -> str:
+    """The text of ``path`` with every run of whitespace as one space (prose wraps anywhere)."""
+    return " ".join(path.read_text().split())
+
+
+def _evals(folder: str) -> pd.DataFrame:
+    return pd.read_csv(REPO / folder / "evals.csv")
+
+
+def _thousands(v: float) -> str:
+    return f"{v:,.0f}".replace("-", "−")
+
+
+def test_the_collapsed_c_seed_0_is_quoted_from_its_files() -> None:
+    runs = [r for r in require_runs(REPO / "results/paper", True) if r.method in PAPER_METHODS]
+    scores, _ = claims.test_scores(runs, load_evals(runs))
+    s = scores[(scores["method"] == "method-c") & (scores["seed"] == 0)].set_index("test_number")
+    r = s["reward"]
+    fired = int(_evals("results/paper/method-c/seed-0")["reuse_fired"].sum())
+    at = ", ".join(f"{_thousands(r[t])} at test {t}" for t in (5, 31, 46))
+    readme = _flat(README)
+    assert f"fired at {fired} of its {len(r)} tests" in readme
+    assert (
+        f"swings from {_thousands(r.min())} to {_thousands(r.max())} ({at}), "
+        f"{_thousands(r.mean())} over the run" in readme
+    )
+    study = _flat(REPO / "docs/choices/study.md")
+    assert f"fired at {fired}, and its probe mean" in study
+    assert (
+        f"swings from {_thousands(r.min())} to {_thousands(r.max())} (mean {_thousands(r.mean())})"
+        in study
+    )
+
+
+def test_the_era_studys_reuse_is_quoted_from_its_files() -> None:
+    cell = "results/studies/era/rmsprop-plain/method-c"
+    text = _flat(STUDIES / "era/README.md")
+    e0, e1, e2 = (_evals(f"{cell}/seed-{k}").set_index("test") for k in range(3))
+    # Seed 0: 2,950 at test 5, then reuse at each of the 15 tests after it.
+    assert e0.loc[5, "reward"] == 2950 and e0.loc[6:20, "reuse_fired"].all()
+    assert "scored 2,950" in text and "each of the 15 tests after it (tests 6–20)" in text
+    # Seed 1: rose at test 6, ends at 3,000, reuse fired after the rise exactly at tests 9, 16.
+    assert (e1.loc[6, "reward"], e1.loc[20, "reward"]) == (2980, 3000)
+    after = e1.loc[7:]
+    assert list(after.index[after["reuse_fired"] == 1]) == [9, 16]
+    assert list(e1.loc[[9, 16], "reward"]) == [-10, -10]
+    assert list(e1.loc[[9, 16], "start_index"]) == [21, 10]
+    assert "rose at test 6 (2,980) and ends at 3,000 at test 20" in text
+    assert "−10 at test 9 (start 21, one only reversing survives) and at test 16 (start 10)" in text
+    # Seed 2: reuse at 11 of 20 tests; first at or above 2,930 at test 19.
+    assert int(e2["reuse_fired"].sum()) == 11 and e2.index[e2["reward"] >= 2930][0] == 19
+    assert "reuse fire at 11 of its 20 tests and reached 2,930 only at test 19" in text
+
+
+@pytest.mark.parametrize("method", ["method-b", "method-c"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_era_cell_shares_its_runs_with_the_paper_protocol(method: str, seed: int) -> None:
+    """What README and study.md say: the era cell's (b), (c) seeds 0–2 are the paper runs' first
+    20 tests, bit for bit (not independent evidence)."""
+    era = REPO / f"results/studies/era/rmsprop-plain/{method}/seed-{seed}"
+    paper = REPO / f"results/paper/{method}/seed-{seed}"
+    ce, cp = (json.loads((d / "config.json").read_text())["config"] for d in (era, paper))
+    assert {k for k in ce.keys() | cp.keys() if ce.get(k) != cp.get(k)} == {"num_tests"}
+    a = pd.read_csv(era / "evals.csv").drop(columns="wall_time")
+    b = pd.read_csv(paper / "evals.csv").drop(columns="wall_time")
+    pd.testing.assert_frame_equal(a, b.iloc[: len(a)])
+    pa = pd.read_csv(era / "probe.csv.xz").drop(columns="seconds")
+    pb = pd.read_csv(paper / "probe.csv.xz").drop(columns="seconds")
+    pd.testing.assert_frame_equal(pa, pb[pb["test"] <= pa["test"].max()])
+    assert "bit for bit" in _flat(README)
+
+
+def test_the_wall_times_are_reports() -> None:
+    report = REPORT.read_text()
+    total = re.search(r"All runs together: (\d+:\d\d:\d\d)", report).group(1)
+    shares = [float(s) for s in re.findall(r"\| ([\d.]+)% \|\n", report)]
+    assert len(shares) == 4
+    probe = f"{min(shares):.1f}–{max(shares):.1f} %"
+    readme = _flat(README)
+    assert f"{total} (h:mm:ss) of runs" in readme and f"the probe {probe}" in readme
+    assert f"the probe at {probe}" in _flat(REPO / "docs/choices/study.md")
+
+
+# --- paths, commands and methods that exist ------------------------------------------------------
+
+#: A token names a repository file when it has one of these endings, or ends with "/".
+FILE_ENDINGS = (".py", ".toml", ".md", ".csv", ".cpp", ".h", ".sh", ".json", ".png", ".xz", ".txt")
+#: Folders a doc's short paths are relative to (``agent/network.py``, ``csrc/``, ``backends/``).
+BASES = [
+    "",
+    "dqnrobot",
+    "dqnrobot/agent",
+    "dqnrobot/agent/engine",
+    "dqnrobot/experiment",
+    "dqnrobot/analysis",
+]
+#: Under results/ only the published folders are files of the repository; the rest are outputs.
+PUBLISHED = ("results/paper", "results/studies", "results/reference", "results/README.md")
+
+
+def _path_tokens(text: str) -> list[str]:
+    spans = re.findall(r"`([^`\n]+)`", re.sub(r"```.*?```", "", text, flags=re.S))
+    blocks = re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S)
+    # A code block's line that begins with a placeholder describes a layout, not files.
+    lines = [s for b in blocks for s in b.splitlines() if "<" not in (s.split() or [""])[0]]
+    out = []
+    for token in " ".join(spans + lines).split():
+        token = token.lstrip("('\"").rstrip(",;:.)'\"")
+        if (
+            "/" not in token
+            or any(ch in token for ch in "<>*{}$=~|[]")
+            or token.startswith(("/", "http", ".venv", "path/to", "ray:"))
+        ):
+            continue
+        if not (token.endswith("/") or token.endswith(FILE_ENDINGS)):
+            continue
+        if token.startswith("results/") and not token.startswith(PUBLISHED):
+            continue
+        out.append(token)
+    return out
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+def test_every_path_named_exists(doc: Path) -> None:
+    text = doc.read_text()
+    missing = [
+        t for t in _path_tokens(text) if not any((REPO / base / t).exists() for base in BASES)
+    ]
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        if target.startswith(("http:", "https:", "mailto:", "#")):
+            continue
+        if not (doc.parent / target.split("#")[0]).exists():
+            missing.append(target)
+    assert not missing, f"{doc.name} names files that do not exist: {missing}"
+
+
+def _commands() -> dict[str, set[str]]:
+    group = typer.main.get_command(app)
+    out = {}
+    for name, cmd in group.commands.items():
+        out[name] = set(getattr(cmd, "commands", {}))
+    return out
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+def test_every_dqnrobot_command_named_exists(doc: Path) -> None:
+    commands = _commands()
+    assert {"run", "evaluate", "plot", "report", "study", "bench"} <= set(commands)
+    wrong = []
+    for cmd, sub in re.findall(r"\bdqnrobot ([a-z][a-z-]*)(?: ([a-z][a-z-]*))?", doc.read_text()):
+        if cmd not in commands:
+            wrong.append(cmd)
+        elif commands[cmd] and sub not in commands[cmd]:
+            wrong.append(f"{cmd} {sub}")
+    assert not wrong, f"{doc.name} names commands that do not exist: {wrong}"
+
+
+def _method_letters() -> list[str]:
+    return sorted(p.stem[-1] for p in (REPO / "experiments").glob("method-?.toml"))
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+def test_every_method_named_exists_and_ranges_name_them_all(doc: Path) -> None:
+    text = doc.read_text()
+    letters = _method_letters()
+    unknown = sorted(set(re.findall(r"\bmethod-([a-z])\b", text)) - set(letters))
+    assert not unknown, f"{doc.name} names methods that do not exist: {unknown}"
+    ends = re.findall(r"method-a(?:\.\.| … | \.\.\. )(?:`?method-)?([a-z])", text)
+    assert all(e == letters[-1] for e in ends), (
+        f"{doc.name}: a range ends before method-{letters[-1]}"
+    )
+
+
+# --- one fact, one place -------------------------------------------------------------------------
+
+
+def test_the_layout_tree_lives_in_architecture_only_and_names_every_module() -> None:
+    arch = (REPO / "docs/ARCHITECTURE.md").read_text()
+    for doc in DOCS:
+        if doc.name != "ARCHITECTURE.md":
+            assert not re.search(r"^dqnrobot/cli\.py\s", doc.read_text(), flags=re.M), doc.name
+    modules = {p.name for p in (REPO / "dqnrobot").rglob("*.py") if p.name != "__init__.py"} - {
+        "__main__.py"
+    }
+    missing = sorted(m for m in modules if m not in arch)
+    assert not missing, f"docs/ARCHITECTURE.md does not name {missing}"
+
+
+def test_the_readme_is_a_front_door() -> None:
+    text = README.read_text()
+    assert len(text.splitlines()) <= 250
+    for heading in ("## Set up and test", "## Reproduce the paper", "## The answer"):
+        assert heading in text
+    # Speed figures live in docs/choices/speed.md only.
+    for doc in (README, REPO / "docs/paper.md"):
+        assert not re.search(r"steps/s|ms per update|update_speedup|\d\s?× faster", doc.read_text())
