@@ -255,10 +255,26 @@ def test_the_era_cell_shares_its_runs_with_the_paper_protocol(method: str, seed:
 
 
 def test_the_wall_times_are_reports() -> None:
+    # The README's row is the paper's four methods' 20 runs: their rows of REPORT.md's table
+    # (method-f/g, beyond the paper, have rows of their own there)
     report = REPORT.read_text()
-    total = re.search(r"All runs together: (\d+:\d\d:\d\d)", report).group(1)
-    shares = [float(s) for s in re.findall(r"\| ([\d.]+)% \|\n", report)]
-    assert len(shares) == 4
+    rows = re.findall(
+        r"^\| \(([a-d])\) [^|]+ \| 5 \| [^|]+ \| [^|]+ \| [^|]+ \| (\d+):(\d\d):(\d\d) \| "
+        r"([\d.]+)% \|$",
+        report,
+        flags=re.M,
+    )
+    assert [r[0] for r in rows] == ["a", "b", "c", "d"]
+    # the sum of the 20 runs' last wall_time, as the report's "All runs together" sums them
+    seconds = int(
+        sum(
+            pd.read_csv(f)["wall_time"].iloc[-1]
+            for m in "abcd"
+            for f in sorted((REPO / f"results/paper/method-{m}").glob("seed-*/evals.csv"))
+        )
+    )
+    total = f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+    shares = [float(r[4]) for r in rows]
     probe = f"{min(shares):.1f}–{max(shares):.1f} %"
     readme = _flat(README)
     assert f"{total} (h:mm:ss) of runs" in readme and f"the probe {probe}" in readme

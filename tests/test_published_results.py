@@ -114,10 +114,11 @@ def test_a_published_study_report_and_figures_regenerate(
     assert render_study(study, out) == committed
 
 
-def test_all_published_results_fit_60_mb() -> None:
+def test_all_published_results_fit_80_mb() -> None:
+    # 60 MB until issue 28 item 6 allowed 80 MB for its runs and the studies' Experiment 2.
     tracked = _tracked(Path("results"))
     # lstat: a tracked link to another cell's run counts as the link, not as the run twice
     total = sum((REPO / p).lstat().st_size for p in tracked)
-    assert total <= 60e6, f"results/ holds {total / 1e6:.1f} MB of committed files"
+    assert total <= 80e6, f"results/ holds {total / 1e6:.1f} MB of committed files"
     # none of what a resume needs: the replay memory and the float32 networks stay local
     assert not [p for p in tracked if p.name in ("checkpoint.pt", "model.pt")]

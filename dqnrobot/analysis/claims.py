@@ -260,6 +260,16 @@ def claim_c4(evals: pd.DataFrame, runs: list[Run]) -> Claim:
 TRAINING_COURSE = "figure8"
 
 
+def final_net_values(ev: pd.DataFrame, column: str) -> np.ndarray:
+    """Per seed, the mean of ``column`` over the greedy episodes of one method's final network
+    on the 8 (its ``eval-figure8.csv``) from the test starts that need no reversing: C5's values.
+
+    The starts that only reversing survives are the same wall for every method: apart.
+    """
+    ev = ev[~ev["start_index"].isin(reversal_starts(TRAINING_COURSE))]
+    return ev.groupby("seed")[column].mean().to_numpy(dtype=float)
+
+
 def _c5_source(
     results: Path, evals: pd.DataFrame, window: tuple[int, int]
 ) -> tuple[str, Callable[[str, str], np.ndarray], pd.DataFrame]:
@@ -271,13 +281,9 @@ def _c5_source(
     """
     evs = {m: load_eval(results, m, TRAINING_COURSE) for m in (A, B, C, D)}
     if all(ev is not None and not ev.empty for ev in evs.values()):
-        # The starts that only reversing survives are the same wall for every method: apart.
-        rev = reversal_starts(TRAINING_COURSE)
 
         def from_eval(method: str, column: str) -> np.ndarray:
-            ev = evs[method]
-            ev = ev[~ev["start_index"].isin(rev)]
-            return ev.groupby("seed")[column].mean().to_numpy(dtype=float)
+            return final_net_values(evs[method], column)
 
         steps = [
             t.assign(method=m)
@@ -388,16 +394,21 @@ def claim_c5(evals: pd.DataFrame, runs: list[Run], traj: pd.DataFrame, results: 
     return share
 
 
-def claim_c6(results: Path, runs: list[Run]) -> Claim:
-    """C6: the (d) net avoids walls and turns both ways on the unseen concave course."""
+def claim_c6(results: Path, runs: list[Run], method: str = ANALYSED_METHOD) -> Claim:
+    """C6: the (d) net avoids walls and turns both ways on the unseen concave course.
+
+    ``method`` applies the same statistic and rule to another method's final nets (the studies'
+    Experiment 2 in every cell, issue 28); the claim itself is about (d).
+    """
+    label = "(d)" if method == ANALYSED_METHOD else method
     claim = Claim(
         "C6",
-        f"the (d) net avoids walls and turns left and right on the unseen {TEST_COURSE} course",
+        f"the {label} net avoids walls and turns left and right on the unseen {TEST_COURSE} course",
         f"share of episodes on {TEST_COURSE} without a collision (one per start pose), "
         "mean over seeds",
         measure="course",
     )
-    ev = load_eval(results, ANALYSED_METHOD, TEST_COURSE)
+    ev = load_eval(results, method, TEST_COURSE)
     claim.rule = (
         f"supported if the 95 % CI of the mean collision-free share lies above {C6_THRESHOLD} and "
         f"that of the share of episodes using both turn actions too; not supported if either lies "
@@ -405,8 +416,8 @@ def claim_c6(results: Path, runs: list[Run]) -> Claim:
     )
     if ev is None or ev.empty:
         claim.details.append(
-            f"no {ANALYSED_METHOD}/eval-{TEST_COURSE}.csv: run "
-            f"`dqnrobot evaluate {ANALYSED_METHOD} --track {TEST_COURSE}`"
+            f"no {method}/eval-{TEST_COURSE}.csv: run "
+            f"`dqnrobot evaluate {method} --track {TEST_COURSE}`"
         )
         return claim
     ev = ev.assign(free=~ev["collided"], both=(ev["left_turns"] > 0) & (ev["right_turns"] > 0))

@@ -21,24 +21,39 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from dqnrobot.analysis import stats  # noqa: E402
+from dqnrobot.analysis.camera_view import (  # noqa: E402
+    CLASSES,
+    VIEW_TRACKS,
+    above_horizon_share,
+    class_shares,
+    nearest_floor,
+    roadless_frames,
+    start_frames,
+)
 from dqnrobot.analysis.claims import (  # noqa: E402
+    TRAINING_COURSE,
     Claim,
+    claim_c6,
     evaluate_claims,
+    final_net_values,
     fmt,
     fmt_ci,
     methods_needed,
     test_scores,
 )
-from dqnrobot.analysis.figures import reward_matrix  # noqa: E402
+from dqnrobot.analysis.figures import TEST_COURSE, reward_matrix  # noqa: E402
 from dqnrobot.analysis.results import (  # noqa: E402
     atomic_write_text,
+    load_eval,
     load_evals,
     method_label,
     methods_of,
+    reversal_starts,
 )
+from dqnrobot.config import CAMERA_PRESETS  # noqa: E402
 from dqnrobot.errors import DqnRobotError  # noqa: E402
 from dqnrobot.experiment.study import Cell, Study  # noqa: E402
-from dqnrobot.layout import find_runs  # noqa: E402
+from dqnrobot.layout import Run, find_runs  # noqa: E402
 
 NOT_TESTED = "not tested"
 _VERDICT_COLOURS = {
@@ -73,6 +88,82 @@ def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, st
         if (scores["method"] == m).any():
             out[m] = (reward_matrix(scores, m)[1], measure)
     return out
+
+
+def _generalisation_rows(study: Study, study_out: Path) -> tuple[list[str], bool]:
+    """Experiment 2 in every cell: the rows of the table (issue 28 item 1).
+
+    Per cell and method: the final nets on the concave course, C6's statistic and rule applied
+    to the method (:func:`dqnrobot.analysis.claims.claim_c6`), and, where the nets were driven on
+    the 8 too, C5's per-seed collision share from the starts that need no reversing
+    (:func:`dqnrobot.analysis.claims.final_net_values`), mean over seeds with its CI. The flag:
+    whether any method of any cell was driven on the concave course.
+    """
+    rows, any_eval = [], False
+    for cell in study.cells:
+        cell_dir = study_out / cell.name
+        runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
+        for m in methods_of(runs):
+            ev = load_eval(cell_dir, m, TEST_COURSE)
+            if ev is None or ev.empty:
+                concave = ["—", "—", "—", "—"]
+            else:
+                any_eval = True
+                c = claim_c6(cell_dir, runs, method=m)
+                rev = ev[ev["start_index"].isin(reversal_starts(TEST_COURSE))]
+                concave = [
+                    f"{int(ev['collided'].sum())}/{len(ev)}",
+                    f"{int(rev['collided'].sum())}/{len(rev)}",
+                    f"{fmt(c.estimate, 2)} {fmt_ci(c.ci, 2)} ({c.seeds})",
+                    f"**{c.verdict}**",
+                ]
+            ev8 = load_eval(cell_dir, m, TRAINING_COURSE)
+            if ev8 is None or ev8.empty:
+                eight = "—"
+            else:
+                v = final_net_values(ev8, "collided")
+                eight = (
+                    f"{fmt(float(v.mean()), 2)} {fmt_ci(stats.bootstrap_mean_ci(v), 2)} ({len(v)})"
+                )
+            rows.append(f"| `{cell.name}` | {m} | " + " | ".join([*concave, eight]) + " |")
+    return rows, any_eval
+
+
+#: A run's keys that change what its camera sees.
+VIEW_KEYS: tuple[str, ...] = tuple(
+    sorted({"camera_preset", "center_line", *(k for p in CAMERA_PRESETS.values() for k in p)})
+)
+
+
+def _view_runs(study: Study, study_out: Path) -> list[tuple[Cell, Run]]:
+    """One finished run per cell and method, where the study's cells differ in what the camera
+    sees (:data:`VIEW_KEYS`); none where every cell sees alike."""
+    picked = []
+    for cell in study.cells:
+        cell_dir = study_out / cell.name
+        runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
+        for m in methods_of(runs):
+            picked.append((cell, min((r for r in runs if r.method == m), key=lambda r: r.seed)))
+    seen = {tuple(repr(r.config.get(k)) for k in VIEW_KEYS) for _, r in picked}
+    return picked if len(seen) > 1 else []
+
+
+def _view_rows(study: Study, study_out: Path) -> list[str]:
+    """What each cell's camera sees from the test starts: the rows of the table."""
+    rows = []
+    for cell, run in _view_runs(study, study_out):
+        for track in VIEW_TRACKS:
+            frames = start_frames(run.config, track)
+            shares = class_shares(frames)
+            mount = run.config.get("camera", "body")
+            rows.append(
+                f"| `{cell.name}` | {run.method} | `{mount}` | {track} | "
+                + " | ".join(f"{100 * shares[c]:.1f}" for c in CLASSES)
+                + f" | {roadless_frames(frames)}/{len(frames)}"
+                + f" | {100 * above_horizon_share(run.config):.1f}"
+                + f" | {fmt(nearest_floor(run.config), 2)} |"
+            )
+    return rows
 
 
 def render_study(study: Study, study_out: Path) -> str:
@@ -154,6 +245,55 @@ def render_study(study: Study, study_out: Path) -> str:
                 f"{fmt(stats.iqm(matrix))} {fmt_ci(stats.iqm_ci(matrix))} | "
                 f"{fmt(float(np.nanmean(matrix)) if matrix.size else float('nan'))} |"
             )
+    gen, any_eval = _generalisation_rows(study, study_out)
+    if any_eval:
+        from dqnrobot.world.track import load_track
+
+        n_starts = len(load_track(TEST_COURSE).test_starts)
+        ceiling = 1 - len(reversal_starts(TEST_COURSE)) / n_starts
+        lines += [
+            "",
+            "## Experiment 2 in every cell",
+            "",
+            f"The final target network of every seed driven greedily from every test start of the "
+            f"{TEST_COURSE} course (`dqnrobot evaluate <method> --track {TEST_COURSE} --results "
+            "<cell folder>`, one episode per start), for every method: the collisions, and C6's "
+            "statistic and rule applied to the method's nets (the collision-free share, mean "
+            "over seeds, 95 % bootstrap CI; the verdict also needs the share of episodes using "
+            "both turn actions above 0.5; like C6 it counts every start, the ones only "
+            f"reversing survives too, so a net that never reverses reaches at most {ceiling:.2f}). "
+            "Where C5 has them (cells with (a)–(d)), the nets "
+            f"were driven on the {TRAINING_COURSE} course too: C5's per-seed collision share "
+            "from the test starts that need no reversing, mean over seeds.",
+            "",
+            f"| cell | method | collisions on {TEST_COURSE} | of them from the starts only "
+            f"reversing survives ({', '.join(map(str, reversal_starts(TEST_COURSE)))}) | C6: "
+            f"collision-free share [95 % CI] (seeds) | by C6's rule | {TRAINING_COURSE}: C5's "
+            "collision share [95 % CI] (seeds) |",
+            "|---|---|---|---|---|---|---|",
+            *gen,
+        ]
+    view = _view_rows(study, study_out)
+    if view:
+        lines += [
+            "",
+            "## What each camera sees",
+            "",
+            "The camera frame (RGB, 50 x 30) of each cell's and method's camera at every test "
+            f"start of the {' and '.join(VIEW_TRACKS)} courses, before any step; each pixel "
+            "counted as the class whose colour is nearest (`dqnrobot.analysis.camera_view`; "
+            "black is the walls and the background above them alike). Shares in % of all "
+            "pixels of the course's starts; frames without road: starts whose frame has no floor "
+            "or line pixel; above the horizon: the rows above the camera's "
+            "horizon, black from every pose (part of the wall share); nearest floor: how far "
+            "ahead of the body's centre the centre column first sees the floor.",
+            "",
+            "| cell | method | mount | course | "
+            + " | ".join(f"{c} %" for c in CLASSES)
+            + " | frames without road | above the horizon % | nearest floor (m) |",
+            "|---|---|---|---|" + "---|" * len(CLASSES) + "---|---|---|",
+            *view,
+        ]
     lines += [
         "",
         "## Figures",

@@ -144,14 +144,18 @@ def publish(results: Path) -> Published:
             continue
         out.files += publish_run(rdir)
         out.runs.append(rdir)
-    method_dirs = sorted({r.parent for r in out.runs})
+    # A method folder of linked runs only holds its own Experiment-2 files (or links to them).
+    method_dirs = sorted({r.parent for r in out.runs} | {link.parent for link in out.links})
     for mdir in method_dirs:
         for path in sorted(mdir.iterdir()):
-            if _EVAL_TRAJECTORIES.match(path.name):
+            if _EVAL_TRAJECTORIES.match(path.name) and not path.is_symlink():
                 compress_file(path)
         for path in sorted(mdir.iterdir()):
             if path.name.startswith("eval-") and path.is_file():
                 out.files.append(path)
+                if path.is_symlink():
+                    # Another cell's evaluation of the same runs: git needs the file it names.
+                    out.files.append(Path(os.path.normpath(mdir / os.readlink(path))))
     # What the analysis wrote from them: REPORT.md, or a study's STUDY.md and its file.
     for pattern in ("README.md", "REPORT.md", "STUDY.md", "study.toml", "figures/*.png"):
         out.files += sorted(results.glob(pattern))
