@@ -41,3 +41,16 @@ def as_sets(overrides: list[str]) -> list[str]:
 
 def _text(value: object) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+#: A tiny study's ``[set]`` block (two tests of 40 steps), for the study files the tests write.
+STUDY_SET = """\
+[set]
+warmup_steps = 40
+test_interval = 40
+target_update_interval = 40
+num_tests = 2
+replay_capacity = 500
+test_max_steps = 10
+batch_size = 8
+"""

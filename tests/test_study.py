@@ -6,27 +6,23 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from protocols import STUDY_SET
 from test_resume import _digest
 from typer.testing import CliRunner
 
 from dqnrobot.cli import app
 from dqnrobot.experiment.study import load_study
 
-TINY_STUDY = """\
+TINY_STUDY = (
+    """\
 description = "two discounts, (c) only in one of them"
 protocol = "quick"
 seeds = 1
 methods = ["method-b"]
 
-[set]
-warmup_steps = 40
-test_interval = 40
-target_update_interval = 40
-num_tests = 2
-replay_capacity = 500
-test_max_steps = 10
-batch_size = 8
-
+"""
+    + STUDY_SET
+    + """
 [factors.gamma]
 "0.9" = { gamma = 0.9 }
 "0.5" = { gamma = 0.5, far_distance = 0.15 }
@@ -35,6 +31,7 @@ batch_size = 8
 methods = ["method-c"]
 where = { gamma = "0.9" }
 """
+)
 
 
 @pytest.fixture(scope="module")

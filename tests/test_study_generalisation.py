@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from protocols import STUDY_SET
 from typer.testing import CliRunner
 
 from dqnrobot.analysis.camera_view import (
@@ -33,25 +34,21 @@ from dqnrobot.experiment.study import load_study
 from dqnrobot.layout import EVAL_COLUMNS
 from dqnrobot.world.camera import BODY_RGB, FLOOR_RGB, LINE_RGB, WALL_RGB
 
-CAMERA_STUDY = """\
+CAMERA_STUDY = (
+    """\
 description = "two cameras"
 protocol = "quick"
 seeds = 1
 methods = ["method-b"]
 
-[set]
-warmup_steps = 40
-test_interval = 40
-target_update_interval = 40
-num_tests = 2
-replay_capacity = 500
-test_max_steps = 10
-batch_size = 8
-
+"""
+    + STUDY_SET
+    + """
 [factors.camera]
 ours = { camera_preset = "ours" }
 webots = { camera_preset = "webots" }
 """
+)
 
 
 def _config(preset: str, mount: str = "body", line: bool = True) -> dict:
