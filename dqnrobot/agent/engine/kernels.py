@@ -175,7 +175,7 @@ def run_checks(warn: bool = True) -> dict[str, str]:
         if name in _AMX_CHECKS and not cpu_features()["AMX-BF16"]:
             # ONEDNN_MAX_CPU_ISA / ATEN_CPU_CAPABILITY below AMX: the operators the kernel
             # follows are then not oneDNN's AMX ones, so there is nothing to match
-            results[name] = "AMX capped (ONEDNN_MAX_CPU_ISA / ATEN_CPU_CAPABILITY / DQNROBOT_AMX)"
+            results[name] = "no AMX: capped (ONEDNN_MAX_CPU_ISA, ATEN_CPU_CAPABILITY, DQNROBOT_AMX)"
             continue
         if name.startswith("rmsprop") and not _module.rmsprop_ready():
             results[name] = "this torch has no MKL vmsSqrt to reproduce"
