@@ -3,6 +3,7 @@ early) and method-g (reuse judged on the probe), on synthetic runs whose answers
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -238,3 +239,16 @@ def test_without_a_probe_everywhere_the_one_start_measure_is_used(tmp_path: Path
     assert row[4] == fmt(x.mean() - y.mean()) == "205.0"
     assert row[9] == f"**{stats.NOT_SUPPORTED}**"
     assert row[10] == "(the measure itself)"
+
+
+def test_the_published_f_runs_repeat_d_until_profit_sharing_switches_off() -> None:
+    # (f) is (d) with Profit Sharing off after test 20: the same seed gives the same first 20
+    # tests, so the report must say its early (f) - (d) rows are one measurement, not two
+    from dqnrobot.analysis.beyond import _shared_tests_line
+
+    runs = analysed_runs(Path(__file__).parents[1] / "results/paper")
+    f_seeds = sorted(r.seed for r in runs if r.method == "method-f")
+    line = " ".join(_shared_tests_line(runs, "method-f", "method-d"))
+    shared = re.findall(r"seed (\d+): tests 1–(\d+)", line)
+    assert f_seeds and shared == [(str(k), "20") for k in f_seeds], line
+    assert _shared_tests_line(runs, "method-f", "method-e") == []  # no (e) runs published

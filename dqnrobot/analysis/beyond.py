@@ -283,6 +283,32 @@ F, G = "method-f", "method-g"
 B, C, D = "method-b", "method-c", "method-d"
 
 
+def _shared_tests_line(runs: list[Run], method: str, base: str) -> list[str]:
+    """A line saying over how many first tests each seed's ``method`` run repeats the ``base``
+    run of the same seed row for row (evals.csv, wall times aside): (f) is (d) until Profit
+    Sharing switches off, so those tests are one measurement, not two."""
+    by_key = {(r.method, r.seed): r for r in runs}
+    shared = {}
+    for (m, seed), run in sorted(by_key.items()):
+        other = by_key.get((base, seed))
+        if m != method or other is None:
+            continue
+        a, b = (pd.read_csv(r.path / "evals.csv").drop(columns="wall_time") for r in (run, other))
+        rows = min(len(a), len(b))
+        same = (a.iloc[:rows].to_numpy() == b.iloc[:rows].to_numpy()).all(axis=1)
+        shared[seed] = int(rows if same.all() else np.argmin(same))
+    if not shared:
+        return []
+    per_seed = ", ".join(f"seed {k}: tests 1–{t}" for k, t in shared.items())
+    return [
+        f"Each {_short(method)} run repeats the {_short(base)} run of its seed row for row "
+        f"(evals.csv, wall times aside) until the switch ({per_seed}): over those tests the "
+        f"{_short(method)} − {_short(base)} rows compare {_short(base)}'s runs with copies of "
+        "some of them, one measurement, not two.",
+        "",
+    ]
+
+
 def _short(method: str) -> str:
     """``(f)`` for ``method-f``: the letter the section's tables name a method by."""
     return f"({method.removeprefix('method-')})"
@@ -464,6 +490,7 @@ def methods_section(runs: list[Run]) -> list[str]:
             "",
             *_hypotheses_table(hyps, scores, beside, margin, n),
             "",
+            *_shared_tests_line(runs, F, D),
         ]
     else:
         lines += [f"No run of {F} is analysed.", ""]
