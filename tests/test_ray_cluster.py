@@ -47,6 +47,12 @@ HOST = Path(__file__).with_name("ray_cluster_host.py")
 #: The least stall period (s): Ray's start-up (a driver connecting, a task's process starting)
 #: moves nothing that the watch sees, and does not follow the training's pace.
 STALL_MIN = 120
+#: Added to the stall period while a removed node's runs wait to be sent out again: Ray declares
+#: a node dead only when its health checks have failed (by default every 3 s, 5 failures, each
+#: waiting up to 10 s for an answer, so up to ~65 s, longer on a loaded machine), and then starts
+#: a fresh worker process; nothing the watch sees moves meanwhile (measured: one CI rehearsal on
+#: the 2-core Xeon with two trainings beside it stalled > 120 s there and passed on rerun).
+NODE_DEATH_ALLOWANCE = 180
 
 
 def _env() -> dict[str, str]:
@@ -361,6 +367,7 @@ def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
     for pid in _task_workers(cluster.worker_raylet):
         os.kill(pid, signal.SIGSTOP)
     assert cluster.ask("remove") == "removed"
+    watch.stall += NODE_DEATH_ALLOWANCE
     err = _finish(proc, watch)
     print(err)
     assert proc.returncode == 0, err
