@@ -21,9 +21,12 @@ $(STAMP): pyproject.toml Makefile
 test: install
 	$(BIN)/pytest
 
+# ruff (style, imports, complexity: pyproject.toml's [tool.ruff]), then mypy over dqnrobot/
+# ([tool.mypy]; its cache is .mypy_cache/, so a second run checks only what changed).
 lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 format: install
 	$(BIN)/ruff format .

@@ -7,8 +7,8 @@ imported until an env is made):
 * ``dqnrobot/Figure8-v0``: the training course;
 * ``dqnrobot/Concave-v0``: the generalisation course.
 
-Both give the paper's state in the world a run trains in (the camera, restart and reward keys of
-``experiments/paper.toml``; RobotEnv keywords override them), like
+Both give the paper's state in the world a run trains in (RobotEnv's defaults: the camera,
+restart and reward keys of ``experiments/paper.toml``; RobotEnv keywords override them), like
 :func:`dqnrobot.experiment.envs.make_run_env`: RobotEnv -> TimeLimit -> GrayscaleObservation ->
 FrameStackObservation(2), observations (2, 30, 50) uint8, e.g.
 ``gymnasium.make("dqnrobot/Figure8-v0", camera="nobody", max_episode_steps=300)``.
@@ -31,7 +31,7 @@ for _id, _track in (("dqnrobot/Figure8-v0", "figure8"), ("dqnrobot/Concave-v0", 
     if _id not in registry:  # a reload must not warn about re-registering
         register(
             id=_id,
-            entry_point="dqnrobot.experiment.envs:paper_robot_env",
+            entry_point="dqnrobot.env:RobotEnv",
             kwargs={"track": _track},
             max_episode_steps=1000,
             additional_wrappers=_PAPER_WRAPPERS,

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import functools
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ParamSpec, TypeVar
 
 import typer
 
@@ -32,12 +33,15 @@ BackendOpt = Annotated[str, typer.Option(help="'process' (local pool) or 'ray'."
 AddressOpt = Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")]
 ProgressOpt = Annotated[bool, typer.Option(help="Show progress bars.")]
 
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
 
-def _clean_errors(fn):
+
+def _clean_errors(fn: Callable[_P, _R]) -> Callable[_P, _R]:
     """Turn a DqnRobotError into one line on stderr and exit code 2."""
 
     @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
+    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
         try:
             return fn(*args, **kwargs)
         except DqnRobotError as e:
@@ -212,9 +216,9 @@ def study_cmd(
     parsed = load_study(file)
     if list_cells:
         n = 0
-        for cell in parsed.cells:
-            typer.echo(f"{cell.name}: {', '.join(cell.methods)} x {len(parsed.seeds)} seeds")
-            n += len(cell.methods) * len(parsed.seeds)
+        for c in parsed.cells:
+            typer.echo(f"{c.name}: {', '.join(c.methods)} x {len(parsed.seeds)} seeds")
+            n += len(c.methods) * len(parsed.seeds)
         typer.echo(f"{len(parsed.cells)} cells, {n} runs, into {out or STUDIES_OUT / parsed.name}")
         return
     path = run_study(parsed, out, jobs, force, backend, address, progress, cells=cell, seeds=seed)
@@ -300,7 +304,7 @@ def bench_orders(
     """Find by experiment the order in which oneDNN sums each product the AMX kernels replace,
     one line per kernel family: the order that matches and each rejected order's mismatches;
     exit status 1 when a documented order does not match here (docs/choices/speed.md)."""
-    from dqnrobot.bench.orders import bench_orders as _orders
+    from dqnrobot.agent.engine.orders import bench_orders as _orders
 
     if not _orders(seed=seed, only=only or ()):
         raise typer.Exit(1)

@@ -84,7 +84,9 @@ class Config:
         return dataclasses.asdict(self)
 
 
-FIELDS: dict[str, type] = {f.name: f.type for f in dataclasses.fields(Config)}
+#: Config's fields and their annotations: strings here (``from __future__ import annotations``),
+#: a type where a field's annotation is evaluated; ``_coerce`` takes either.
+FIELDS: dict[str, Any] = {f.name: f.type for f in dataclasses.fields(Config)}
 _TYPES = {"str": str, "int": int, "float": float, "bool": bool}
 _CHOICES = {
     "camera": ("body", "nobody"),

@@ -3,8 +3,11 @@
 ``RobotEnv`` gives the raw (30, 50, 3) RGB camera frame; ``make_env`` (and the registered ids
 ``dqnrobot/Figure8-v0``, ``dqnrobot/Concave-v0``) add gymnasium's TimeLimit, GrayscaleObservation
 and FrameStackObservation(2), the paper's state ``{phi_t, phi_{t-1}}`` as a (2, 30, 50) uint8
-array. The top-down picture is drawn by :mod:`dqnrobot.world.topdown`; ``snapshot``/``restore``
-(:mod:`dqnrobot.env_state`) carry a whole (wrapped) env mid-episode through ``torch.save``.
+array. Unless told otherwise, all of them build the world of ``experiments/paper.toml`` (its
+camera, restart and reward keys, :func:`world_options`), the world a run trains in; the episode's
+step cap is the TimeLimit's alone. The top-down picture is drawn by
+:mod:`dqnrobot.world.topdown`; ``snapshot``/``restore`` (:mod:`dqnrobot.env_state`) carry a whole
+(wrapped) env mid-episode through ``torch.save``.
 
 Reward (paper §4.3), checked in this order: -20 when the robot touched a wall during the action
 (a collision also ends the episode), else -10 when the action was "backward", else +10 when the
@@ -16,6 +19,7 @@ Sharing keys on the -20); backward wins over "far" so that reversing is never re
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +29,15 @@ from gymnasium import spaces
 from gymnasium.wrappers import FrameStackObservation, GrayscaleObservation, TimeLimit
 
 from dqnrobot.actions import BACKWARD, NUM_ACTIONS
+from dqnrobot.config import Config, paper_defaults
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, Camera, MountGeometry
+from dqnrobot.world.camera import (
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    Camera,
+    MountGeometry,
+    mount_geometry,
+)
 from dqnrobot.world.physics import Physics, RobotSpec, wrap_angle
 from dqnrobot.world.sensors import read_sensors
 from dqnrobot.world.topdown import course_picture, draw_robot
@@ -58,12 +69,16 @@ _OPTION_KEYS = ("start", "index", "pose")
 class RobotEnv(gym.Env):
     """The two-wheeled robot on a course; the observation is its RGB camera frame.
 
+    Every world keyword left at None takes the value of ``experiments/paper.toml`` (as the
+    registered ids do), so ``RobotEnv()`` is the world a run at the defaults trains in. The env
+    never truncates: the step cap is gymnasium's TimeLimit (``make_env``, ``gymnasium.make``),
+    whose count :mod:`dqnrobot.env_state` snapshots with the rest.
+
     Args:
         track: a course name (``"figure8"``, ``"concave"``), a course file path, or a Track.
         camera: the camera mount, ``"body"`` (sees its own body) or ``"nobody"``.
-        max_episode_steps: ``truncated`` becomes True at this many steps (None: never).
         render_mode: None or ``"rgb_array"`` (a top-down picture of course, robot and trail).
-        camera_geometry: the camera's geometry when not the mount's default
+        camera_geometry: the camera's geometry
             (``dqnrobot.world.camera.mount_geometry(mount, hfov_deg=..., ...)``).
         far_distance: +10 when every sensor reads at least this (m).
         restart_heading: after a collision, face one of the two road directions (``"road"``),
@@ -76,7 +91,7 @@ class RobotEnv(gym.Env):
             travel and heading change are scaled (independently); 0 = exact actions.
 
     Raises:
-        DqnRobotError: an unknown course, camera mount or render mode, or a bad step cap.
+        DqnRobotError: an unknown course, camera mount, render mode or world setting.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -85,35 +100,43 @@ class RobotEnv(gym.Env):
         self,
         track: str | Path | Track = "figure8",
         camera: str = "body",
-        max_episode_steps: int | None = 1000,
         render_mode: str | None = None,
         *,
         camera_geometry: MountGeometry | None = None,
-        far_distance: float = FAR_DISTANCE,
-        restart_heading: str = "road",
-        center_line: bool = True,
-        camera_noise: float = 0.0,
-        actuator_noise: float = 0.0,
+        far_distance: float | None = None,
+        restart_heading: str | None = None,
+        center_line: bool | None = None,
+        camera_noise: float | None = None,
+        actuator_noise: float | None = None,
     ) -> None:
-        if restart_heading not in RESTART_HEADINGS:
+        world: dict[str, Any] = {
+            "camera_geometry": camera_geometry,
+            "far_distance": far_distance,
+            "restart_heading": restart_heading,
+            "center_line": center_line,
+            "camera_noise": camera_noise,
+            "actuator_noise": actuator_noise,
+        }
+        if any(v is None for v in world.values()):
+            paper = world_options({**paper_defaults(), "camera": camera})
+            world = {k: paper[k] if v is None else v for k, v in world.items()}
+        if world["restart_heading"] not in RESTART_HEADINGS:
             raise DqnRobotError(
                 f"restart_heading must be one of {', '.join(RESTART_HEADINGS)}, "
-                f"got {restart_heading!r}"
+                f"got {world['restart_heading']!r}"
             )
-        if not (camera_noise >= 0 and actuator_noise >= 0 and far_distance > 0):
+        if not (
+            world["camera_noise"] >= 0
+            and world["actuator_noise"] >= 0
+            and world["far_distance"] > 0
+        ):
             raise DqnRobotError("camera_noise and actuator_noise must be >= 0, far_distance > 0")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise DqnRobotError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if max_episode_steps is not None and (
-            isinstance(max_episode_steps, bool)
-            or not isinstance(max_episode_steps, int)
-            or max_episode_steps < 1
-        ):
-            raise DqnRobotError(f"max_episode_steps must be an int >= 1, got {max_episode_steps!r}")
         self.track = track if isinstance(track, Track) else load_track(track)
         self.mount = camera
         floor = self.track.floor
-        if not center_line:
+        if not world["center_line"]:
             floor = np.empty_like(floor)
             floor[...] = np.array(FLOOR_GRAY, dtype=np.uint8)
         self.camera = Camera(
@@ -122,14 +145,13 @@ class RobotEnv(gym.Env):
             floor,
             self.track.floor_resolution,
             self.track.wall_height,
-            geometry=camera_geometry,
+            geometry=world["camera_geometry"],
         )
-        self.far_distance = float(far_distance)
-        self.restart_heading = restart_heading
-        self.camera_noise = float(camera_noise)
-        self.actuator_noise = float(actuator_noise)
+        self.far_distance = float(world["far_distance"])
+        self.restart_heading: str = world["restart_heading"]
+        self.camera_noise = float(world["camera_noise"])
+        self.actuator_noise = float(world["actuator_noise"])
         self.render_mode = render_mode
-        self.max_episode_steps = max_episode_steps
         self.spec_robot = RobotSpec()
         self.physics = Physics(self.track.walls, self.spec_robot)
         self.observation_space = spaces.Box(0, 255, (IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
@@ -178,8 +200,8 @@ class RobotEnv(gym.Env):
             action: 0 forward, 1 turn right, 2 turn left, 3 backward.
 
         Returns:
-            ``(obs, reward, terminated, truncated, info)``; terminated on a collision,
-            truncated at ``max_episode_steps``.
+            ``(obs, reward, terminated, truncated, info)``; terminated on a collision, never
+            truncated (the TimeLimit around it caps the episode).
         """
         a = int(action)
         if not 0 <= a <= 3:
@@ -201,8 +223,7 @@ class RobotEnv(gym.Env):
             reward = REWARD_FAR
         else:
             reward = 0.0
-        truncated = self.max_episode_steps is not None and self.steps >= self.max_episode_steps
-        return self._observe(x, y, h), reward, collided, truncated, info
+        return self._observe(x, y, h), reward, collided, False, info
 
     def render(self) -> np.ndarray | None:
         """The top-down picture (RGB uint8, y up) with ``render_mode="rgb_array"``, else None."""
@@ -368,6 +389,43 @@ def _rng_from_plain(state: dict[str, Any]) -> dict[str, Any]:
 # --- the paper's state ---------------------------------------------------------------------
 
 
+#: What a run whose config.json lacks a world key (made before the key existed) ran with: the
+#: first reading. Its camera keys' are :func:`~dqnrobot.world.camera.mount_geometry`'s own
+#: (``config.CAMERA_PRESETS["ours"]``).
+BEFORE_THE_KEY: dict[str, Any] = {
+    "far_distance": FAR_DISTANCE,
+    "restart_heading": "road",
+    "center_line": True,
+    "camera_noise": 0.0,
+    "actuator_noise": 0.0,
+}
+
+
+def world_options(config: Config | Mapping[str, Any]) -> dict[str, Any]:
+    """RobotEnv's world keywords, every one of them, from a config.
+
+    Args:
+        config: a Config, ``config.paper_defaults()`` or the ``config`` object of a run's
+            config.json (a key it lacks, from a run older than that key, takes the value the
+            run ran with: :data:`BEFORE_THE_KEY`, the mount's default camera).
+    """
+    c = config.to_dict() if isinstance(config, Config) else dict(config)
+    mount = c.get("camera", "body")
+    geometry: dict[str, float] = {}
+    for key, field in (
+        (f"{mount}_camera_height", "height"),
+        (f"{mount}_camera_forward", "forward"),
+        ("camera_hfov_deg", "hfov_deg"),
+        ("camera_horizon_row", "horizon_row"),
+    ):
+        if key in c:
+            geometry[field] = c[key]
+    options: dict[str, Any] = {"camera_geometry": mount_geometry(mount, **geometry)}
+    for key, before in BEFORE_THE_KEY.items():
+        options[key] = c.get(key, before)
+    return options
+
+
 def make_env(
     track: str | Path | Track = "figure8",
     camera: str = "body",
@@ -380,18 +438,17 @@ def make_env(
     Args:
         track: a course name, course file path, or Track.
         camera: the camera mount, ``"body"`` or ``"nobody"``.
-        max_steps: the step cap (``truncated`` at this many steps).
+        max_steps: the step cap (TimeLimit's ``truncated`` at this many steps).
         render_mode: None or ``"rgb_array"``.
         world: RobotEnv's keyword-only settings (camera geometry, far distance, restart
-            heading, center line, noise); a run's come from ``experiment.envs.world_options``.
+            heading, center line, noise), each left out ``experiments/paper.toml``'s; a run's
+            come from :func:`world_options`.
 
     Returns:
         an env whose observation is (2, 30, 50) uint8: ``obs[-1]`` the newest frame, ``obs[0]``
         the previous one (at reset both are the first frame).
     """
-    env: gym.Env = RobotEnv(
-        track, camera, max_episode_steps=max_steps, render_mode=render_mode, **world
-    )
+    env: gym.Env = RobotEnv(track, camera, render_mode=render_mode, **world)
     env = TimeLimit(env, max_steps)
     return _paper_wrappers(env)
 

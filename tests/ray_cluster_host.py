@@ -5,16 +5,42 @@ Usage: ``python ray_cluster_host.py HIDDEN PRIVATE``. With PRIVATE = 1 it first 
 tmpfs over HIDDEN (in its own mount namespace: the nodes see that, the driver the real folder).
 Both nodes listen on loopback only (127.0.0.1), without a dashboard. Prints one JSON line
 (address, head and worker node ids, the worker node's raylet pid), then
-obeys lines on stdin: ``remove`` (kill the worker node's processes), ``ls`` (a JSON list of the
-files the nodes see under HIDDEN); end of input shuts the cluster down.
+obeys lines on stdin: ``remove`` (kill the worker node's processes, all of them, as a machine
+that dies takes them with it), ``ls`` (a JSON list of the files the nodes see under HIDDEN); end of
+input shuts the cluster down.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
+
+
+def _remove(cluster: Any, worker: Any, raylet: int) -> None:
+    """Kill the worker node's processes, all of them, as a machine that dies takes them along.
+
+    ``remove_node`` kills the node's own Ray processes (its raylet first) but not the task workers
+    under the raylet: a running worker exits by itself once it sees its raylet gone, but one the
+    test has frozen (SIGSTOP) cannot. What killed such a worker was only the kernel's rule for an
+    orphaned process group (each worker leads its own): when the raylet dies, a group with a
+    member already *stopped* gets SIGHUP and SIGCONT. A SIGSTOP lands asynchronously, and on a
+    loaded machine the worker's stop could still be under way when the raylet died: then no
+    SIGHUP came, the worker stopped just after and lived on, frozen, with its sockets open, so
+    that the driver's call to it neither failed nor answered and the driver never heard that its
+    task was lost (seen: the test hung in 2 of 5 runs beside two trainings). So the rest of the
+    node's processes are killed here too; psutil checks each one's start time first, so a
+    reused pid is never hit."""
+    import psutil  # ray's own copy (its thirdparty_files), on the path once ray is imported
+
+    tree = psutil.Process(raylet).children(recursive=True)
+    cluster.remove_node(worker, allow_graceful=False)
+    for proc in tree:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.kill()
 
 
 def main() -> None:
@@ -40,7 +66,7 @@ def main() -> None:
         for line in sys.stdin:
             cmd = line.strip()
             if cmd == "remove":
-                cluster.remove_node(worker, allow_graceful=False)
+                _remove(cluster, worker, raylet)
                 print("removed", flush=True)
             elif cmd == "ls":
                 print(json.dumps(sorted(str(p) for p in hidden.rglob("*"))), flush=True)

@@ -19,9 +19,9 @@ else:  # the CPU engine sets the allocator itself: leave glibc's defaults this t
     # and skip the kernels' self-checks: their freed multi-MB probes would raise glibc's
     # dynamic mmap threshold before the first update, hiding what the defaults do in a process
     # that frees no such block before training
-    from dqnrobot.agent.engine import kernels
+    from dqnrobot.agent.engine import checks, kernels
     kernels.module()
-    kernels._results = dict.fromkeys(kernels.CHECKS, "ok")
+    checks._results = dict.fromkeys(checks.CHECKS, "ok")
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import load_config

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from dqnrobot.agent.engine import select
+from dqnrobot.agent.engine import cpuinfo, select
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.bench.train import (
     DRAWS_PER_TARGET,
-    BaselineUpdate,
+    YardstickUpdate,
     _loop_steps,
     _random_memory,
     _update_counts,
@@ -68,7 +68,7 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
     assert out["default_vs_plain"] == pytest.approx(out["plain_update_ms"] / out["update_ms"])
     assert out["threads"] == 1
     assert out["torch"] == torch.__version__
-    assert out["cpu"] == select.cpu_model() and out["cpu_features"] == select.cpu_features()
+    assert out["cpu"] == cpuinfo.cpu_model() and out["cpu_features"] == cpuinfo.cpu_features()
     paper = load_config(PAPER)
     assert out["precision"] == paper.precision
     resolution = select.resolve_precision(paper.precision, "cpu")
@@ -144,7 +144,7 @@ def test_update_flops_is_the_hand_count() -> None:
 
 
 def test_fp32_peak_is_lanes_times_fma_units_times_clock() -> None:
-    none = dict.fromkeys(select.FEATURES.values(), False)
+    none = dict.fromkeys(cpuinfo.FEATURES.values(), False)
     avx512 = {**none, "AVX-512": True, "AVX2": True, "FMA": True}
     assert fp32_peak(avx512, 2600.0)[0] == pytest.approx(16 * 2 * 2 * 2.6)
     assert fp32_peak({**none, "AVX2": True, "FMA": True}, 3000.0)[0] == pytest.approx(96.0)
@@ -155,7 +155,7 @@ def test_fp32_peak_is_lanes_times_fma_units_times_clock() -> None:
 
 
 def test_targets_are_per_cpu() -> None:
-    none = dict.fromkeys(select.FEATURES.values(), False)
+    none = dict.fromkeys(cpuinfo.FEATURES.values(), False)
     avx2 = {**none, "AVX2": True, "FMA": True}
     amx = {**avx2, "AVX-512": True, "AVX512-BF16": True, "AMX-BF16": True}
     assert targets(amx)["update_ms"][:2] == ("<=", 3.5)
@@ -189,28 +189,32 @@ def test_bf16_is_not_timed_without_amx(monkeypatch: pytest.MonkeyPatch) -> None:
     assert set(skipped) == {"default", "bf16"}
 
 
-def test_baseline_is_the_papers_update() -> None:
+def test_the_yardstick_is_the_papers_update() -> None:
     """The yardstick computes the same loss and step as the project's fp32 learner."""
     paper = load_config(str(experiments_dir() / "paper.toml"))
     learner = DQNLearner(dataclasses.replace(paper, precision="fp32"), seed=0)
-    baseline = BaselineUpdate(paper, seed=3)
+    yardstick = YardstickUpdate(paper, seed=3)
     with torch.no_grad():  # same parameter order in both: conv1, conv2, fc1, fc2 (w, b)
-        for dst, src in zip(baseline.online.parameters(), learner.online.parameters(), strict=True):
+        for dst, src in zip(
+            yardstick.online.parameters(), learner.online.parameters(), strict=True
+        ):
             dst.copy_(src)
-        for dst, src in zip(baseline.target.parameters(), learner.target.parameters(), strict=True):
+        for dst, src in zip(
+            yardstick.target.parameters(), learner.target.parameters(), strict=True
+        ):
             dst.copy_(src)
-    assert sum(p.numel() for p in baseline.online.parameters()) == 185_668
+    assert sum(p.numel() for p in yardstick.online.parameters()) == 185_668
     memory = _random_memory(500, 500)
     assert len(memory) == 500
     with torch.random.fork_rng(devices=[]):
         for _ in range(3):
             batch = memory.sample(32)
             want, _ = learner.update(batch)
-            got = baseline.update(batch)
+            got = yardstick.update(batch)
             assert got == pytest.approx(want, rel=1e-5)
     probe = torch.as_tensor(memory.sample(8).obs)
     np.testing.assert_allclose(
-        baseline.online(probe.float() / 255.0).detach().numpy(),
+        yardstick.online(probe.float() / 255.0).detach().numpy(),
         learner.online(probe).detach().numpy(),
         rtol=1e-5,
         atol=1e-6,

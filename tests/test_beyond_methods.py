@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from test_report import NUM_TESTS, write_run
-from test_starts import with_probe
+from synthetic import NUM_TESTS, with_probe, write_run
 
 from dqnrobot import layout
 from dqnrobot.analysis import stats

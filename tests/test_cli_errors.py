@@ -3,51 +3,16 @@ directory left byte for byte as it was."""
 
 from __future__ import annotations
 
-import hashlib
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from typer.testing import CliRunner
+from helpers import RING, run_in_process, tree_digest
 
-from dqnrobot.cli import app
-
-# A small valid course (a rounded square), so the broken variants below fail for the one reason
-# each is meant to, not for another.
-RING = """\
-name = "ring"
-arena = [3.0, 3.0]
-road_width = 0.60
-wall_height = 0.15
-line_width = 0.03
-start = [0.8, 0.4, 0.0]
-pieces = [
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-  { straight = 1.4 }, { arc = 90, radius = 0.4 },
-]
-
-[starts.train]
-position = [1.5, 0.4]
-headings = [0, 180]
-
-[starts.test]
-positions = [[1.5, 0.4], [2.6, 1.5]]
-headings = [0, 180]
-"""
+# The broken variants of RING (a small valid course), each failing for one reason.
 OPEN_RING = RING.replace("  { straight = 1.4 }, { arc = 90, radius = 0.4 },\n]", "]")
 OFF_ROAD_START = RING.replace("position = [1.5, 0.4]", "position = [1.5, 1.5]")
-
-
-def _snapshot(root: Path) -> dict[str, str]:
-    """Every path under ``root`` with the hash of its content ('dir' for folders)."""
-    out = {}
-    for p in sorted(root.rglob("*")):
-        rel = str(p.relative_to(root))
-        out[rel] = "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
 
 
 @pytest.fixture
@@ -114,9 +79,9 @@ def test_bad_input_is_one_error_line_and_writes_nothing(
     paths = {**_files(tmp_path), "missing.toml": tmp_path / "missing.toml"}
     for name, path in paths.items():
         args = [a.replace("{" + name + "}", str(path)) for a in args]
-    before = _snapshot(results)
+    before = tree_digest(results)
 
-    r = CliRunner().invoke(app, ["run", *args, "--out", str(results), "--no-progress"])
+    r = run_in_process(results, *args)
 
     lines = r.stderr.splitlines()
     assert r.exit_code != 0, r.stderr
@@ -124,7 +89,7 @@ def test_bad_input_is_one_error_line_and_writes_nothing(
     assert lines[0].startswith("error: "), lines
     assert fragment in lines[0]
     assert r.stdout == ""
-    assert _snapshot(results) == before
+    assert tree_digest(results) == before
 
 
 def test_the_valid_course_behind_the_broken_ones_loads(tmp_path: Path) -> None:
@@ -140,10 +105,8 @@ def test_ray_backend_without_ray_installed_says_how_to_get_it(
     results: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` sees where it is missing
-    before = _snapshot(results)
-    r = CliRunner().invoke(
-        app, ["run", "method-d", "--backend", "ray", "--out", str(results), "--no-progress"]
-    )
+    before = tree_digest(results)
+    r = run_in_process(results, "method-d", "--backend", "ray")
     assert r.exit_code == 2
     assert r.stderr == "error: the ray backend needs ray: pip install 'dqnrobot[ray]'\n"
-    assert _snapshot(results) == before
+    assert tree_digest(results) == before

@@ -34,9 +34,10 @@ def test_methods_switch_only_what_they_add():
 
 def test_protocol_overlay_and_set_apply_in_order():
     quick = tomllib.loads((experiments_dir() / "quick.toml").read_text())
+    overlaid = load_config("method-d", "quick")
+    assert overlaid.num_tests == quick["num_tests"] != load_config("method-d").num_tests
     c = load_config("method-d", "quick", ["num_tests=3", "camera=nobody", "gamma=0.5"])
-    assert c.warmup_steps == quick["warmup_steps"] != load_config("method-d").warmup_steps
-    assert c.num_tests == 3 and c.camera == "nobody"
+    assert c.num_tests == 3 and c.camera == "nobody"  # --set after the overlay
     assert c.gamma == 0.5 and c.profit_sharing
     assert isinstance(load_config("method-d", None, ["learning_rate=1"]).learning_rate, float)
 

@@ -101,7 +101,7 @@ def _report_summary() -> dict[str, dict[str, str]]:
 def _c4_without_c_seed_0() -> stats.Comparison:
     """C4's statistic with (c)'s seed 0 left out, by the report's own functions."""
     runs = [r for r in require_runs(REPO / "results/paper", True) if r.method in PAPER_METHODS]
-    scores, measure = claims.test_scores(runs, load_evals(runs))
+    scores, measure = claims.scores_per_test(runs, load_evals(runs))
     assert measure == "probe"
     scores = scores[~((scores["method"] == "method-c") & (scores["seed"] == 0))]
     w = claims.late_window(50)
@@ -197,7 +197,7 @@ def _thousands(v: float) -> str:
 
 def test_the_collapsed_c_seed_0_is_quoted_from_its_files() -> None:
     runs = [r for r in require_runs(REPO / "results/paper", True) if r.method in PAPER_METHODS]
-    scores, _ = claims.test_scores(runs, load_evals(runs))
+    scores, _ = claims.scores_per_test(runs, load_evals(runs))
     s = scores[(scores["method"] == "method-c") & (scores["seed"] == 0)].set_index("test_number")
     r = s["reward"]
     fired = int(_evals("results/paper/method-c/seed-0")["reuse_fired"].sum())

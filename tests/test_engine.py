@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from dqnrobot.agent.engine import cpu, kernels
+from dqnrobot.agent.engine import checks, cpu, kernels
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.agent.network import QNetwork
 from dqnrobot.bench.train import _random_memory
 from dqnrobot.config import Config, load_config
 
 amx_only = pytest.mark.skipif(
-    not kernels.ok(*cpu.BY_HAND_KERNELS),
+    not checks.ok(*cpu.BY_HAND_KERNELS),
     reason="the update by hand needs the AMX kernels: no AMX-BF16 here, or one failed its check",
 )
 
@@ -86,7 +86,7 @@ def test_the_forward_by_hand_is_the_operators_forward(
     flat = cpu.FlatParameters(net)
     x = torch.randint(0, 256, (batch, 2, 30, 50), dtype=torch.uint8)
     q, tape = cpu.forward(flat.bf16(), x)
-    monkeypatch.setattr(kernels, "AMX_ENABLED", False)  # the layers as oneDNN's operators
+    monkeypatch.setattr(checks, "AMX_ENABLED", False)  # the layers as oneDNN's operators
     with torch.no_grad():
         want = cpu.layers(flat.bf16(), x)
     assert tape is None and q.dtype == torch.float32 and q.shape == (batch, 4)
@@ -123,7 +123,7 @@ def test_the_bf16_copy_follows_every_write_to_the_weights() -> None:
     optimizer.step()
     assert same()
     # so does the one-pass kernel, which bumps the version counter as ATen's in-place ops do
-    if kernels.ok("rmsprop"):
+    if checks.ok("rmsprop"):
         before = flat.data._version
         kernels.module().rmsprop_step(flat.data, flat.grad, flat.grad.abs(), 0.1, 0.9, 0.01)
         assert flat.data._version > before
@@ -137,15 +137,15 @@ def test_by_hand_only_where_the_amx_kernels_run(monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setattr(cpu, "BY_HAND", False)
     assert not DQNLearner(paper, seed=0).engine.by_hand
     monkeypatch.setattr(cpu, "BY_HAND", True)
-    monkeypatch.setattr(kernels, "AMX_ENABLED", False)
+    monkeypatch.setattr(checks, "AMX_ENABLED", False)
     assert not DQNLearner(paper, seed=0).engine.by_hand
-    monkeypatch.setattr(kernels, "AMX_ENABLED", True)
+    monkeypatch.setattr(checks, "AMX_ENABLED", True)
     by_hand = DQNLearner(paper, seed=0).engine.by_hand
-    assert by_hand == kernels.ok(*cpu.BY_HAND_KERNELS)
+    assert by_hand == checks.ok(*cpu.BY_HAND_KERNELS)
 
 
 @pytest.mark.skipif(
-    not kernels.ok("rmsprop_bf16_grads"),
+    not checks.ok("rmsprop_bf16_grads"),
     reason="the one-pass RMSProp from bf16 gradients is not used here (not built or check failed)",
 )
 def test_the_one_pass_step_from_bf16_gradients_is_add_then_step_then_cast() -> None:
@@ -204,3 +204,33 @@ def _layout(p: torch.Tensor) -> torch.memory_format:
     return (
         torch.channels_last if p.dim() == 4 and not p.is_contiguous() else torch.contiguous_format
     )
+
+
+@pytest.mark.parametrize("precision", ["fp32", "fp32-fast", "bf16"])
+def test_every_engine_is_an_engine(precision: str) -> None:
+    """``engine.choose`` returns an ``Engine``: what the learner and the loop call is there."""
+    from dqnrobot.agent.engine import Engine, PlainEngine
+
+    learner = DQNLearner(load_config("method-d", overrides=[f"precision='{precision}'"]), seed=0)
+    assert isinstance(learner.engine, Engine)
+    assert isinstance(learner.engine, PlainEngine if precision == "fp32" else cpu.CpuEngine)
+
+
+def test_the_switches_old_names_still_work_with_one_warning(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from dqnrobot.agent.engine import switches
+
+    for new, old in switches.RENAMED.items():
+        monkeypatch.delenv(new, raising=False)
+        monkeypatch.delenv(old, raising=False)
+        assert switches.on(new)
+        monkeypatch.setenv(new, "0")
+        assert not switches.on(new)
+        monkeypatch.delenv(new)
+        monkeypatch.setenv(old, "0")
+        with pytest.warns(FutureWarning, match=f"{old} is deprecated.*set {new} instead"):
+            assert not switches.on(new)
+        monkeypatch.setenv(new, "1")  # the new name wins
+        with pytest.warns(FutureWarning, match=f"{new} is set and wins"):
+            assert switches.on(new)

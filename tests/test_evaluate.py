@@ -15,7 +15,7 @@ from dqnrobot.agent.network import QNetwork
 from dqnrobot.analysis.video import FRAME_HEIGHT, VIDEO_START, write_video
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import save_target_network
 from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.experiment.evaluate import (
     evaluate_method,
@@ -23,6 +23,7 @@ from dqnrobot.experiment.evaluate import (
     run_episode,
     single_thread,
 )
+from dqnrobot.experiment.record import read_config_record
 from dqnrobot.layout import EVAL_COLUMNS, EVAL_TRAJECTORY_COLUMNS
 
 CAP = 12  # test_max_steps of the fake runs: short episodes keep the test fast
@@ -40,7 +41,7 @@ def trained_run(root: Path, method: str, seed: int, cap: int = CAP) -> Path:
         )
     )
     torch.manual_seed(seed)
-    store.save_target_network(run / "target.pt", QNetwork().state_dict())
+    save_target_network(run / "target.pt", QNetwork().state_dict())
     return run
 
 
@@ -87,7 +88,7 @@ def test_evaluate_writes_one_row_per_seed_and_start(tmp_path: Path) -> None:
     run = tmp_path / "method-d" / "seed-3"
     net = load_target_network(run / "target.pt")
     # the run's own camera and rules (its config.json), on the other course
-    env = make_run_env(store.read_config_record(run)["config"], CAP, track="concave")
+    env = make_run_env(read_config_record(run)["config"], CAP, track="concave")
     with single_thread():
         ep = run_episode(env, net, 5)
     rows = traj[(traj["seed"] == 3) & (traj["start_index"] == 5)]
@@ -111,7 +112,7 @@ def test_video_has_one_frame_per_state(tmp_path: Path) -> None:
     assert path == run / "video-figure8.mp4"
     net = load_target_network(run / "target.pt")
     with single_thread():
-        env = make_run_env(store.read_config_record(run)["config"], 8)
+        env = make_run_env(read_config_record(run)["config"], 8)
         steps = run_episode(env, net, VIDEO_START).steps
     cap = cv2.VideoCapture(str(path))
     assert cap.isOpened()

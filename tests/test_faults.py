@@ -5,53 +5,27 @@ fault is gone a rerun resumes to the results of an uninterrupted run."""
 
 from __future__ import annotations
 
-import csv
 import errno
-import hashlib
 import json
 import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from protocols import CLI, as_sets, tiny
-from typer.testing import CliRunner
+from helpers import csv_rows, run_command, run_in_process, tree_digest
+from protocols import FOUR_TESTS, as_sets
 
 from dqnrobot import layout
-from dqnrobot.cli import app
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_checkpoint
+from dqnrobot.experiment.files import CsvLog
 
 # 4 tests: checkpoints at steps 250, 300, 350, 400 (the protocol of tests/test_resume.py).
-TINY = tiny(num_tests=4)
-SETS = as_sets(TINY)
-
-
-def _env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1"}
-
-
-def _cli(out: Path, *extra: str) -> list[str]:
-    return [*CLI, "run", "method-d", "--out", str(out), "--no-progress", *SETS, *extra]
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
-
-
-def _digest(root: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(root)): "dir"
-        if p.is_dir()
-        else hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(root.rglob("*"))
-    }
+SETS = as_sets(FOUR_TESTS)
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +33,8 @@ def whole(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Uninterrupted runs of method-d seeds 0 and 1 (one thread each); returns the results dir."""
     out = tmp_path_factory.mktemp("whole")
     subprocess.run(
-        _cli(out, "--seeds", "2", "--jobs", "2"),
+        run_command(out, "method-d", "--seeds", "2", "--jobs", "2", sets=SETS),
         check=True,
-        env=_env(),
         capture_output=True,
         timeout=300,
     )
@@ -118,14 +91,15 @@ def test_a_full_disk_is_one_line_naming_the_file_and_a_rerun_resumes(
     cannot be written; with nothing left, whichever file grows next fails."""
     out = small_disk / "results"
     rdir = out / "method-d" / "seed-0"
-    proc = subprocess.Popen(_cli(out, "--seed", "0"), env=_env(), stderr=subprocess.PIPE, text=True)
+    cmd = run_command(out, "method-d", "--seed", "0", sets=SETS)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     while not (rdir / "checkpoint.pt").is_file():
         assert proc.poll() is None, proc.stderr.read()
         assert time.monotonic() < deadline
         time.sleep(0.01)
     proc.send_signal(signal.SIGSTOP)  # hold it still while the disk fills
-    before = store.load_checkpoint(rdir / "checkpoint.pt")
+    before = load_checkpoint(rdir / "checkpoint.pt")
     assert before["test"] == 1
     ckpt_bytes = (rdir / "checkpoint.pt").read_bytes()
     filler = _fill(small_disk, leave)
@@ -153,20 +127,21 @@ def test_a_full_disk_is_one_line_naming_the_file_and_a_rerun_resumes(
     for name, length in before["csv_sizes"].items():
         data = (rdir / name).read_bytes()
         assert len(data) >= length and data.endswith(b"\n"), name
-    assert _rows(rdir / "evals.csv")[:1] == _rows(whole / "method-d" / "seed-0" / "evals.csv")[:1]
+    assert (
+        csv_rows(rdir / "evals.csv")[:1]
+        == csv_rows(whole / "method-d" / "seed-0" / "evals.csv")[:1]
+    )
 
     filler.unlink()  # space freed: the same command resumes and ends as an uninterrupted run
-    r = subprocess.run(
-        _cli(out, "--seed", "0"), env=_env(), capture_output=True, text=True, timeout=300
-    )
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     for name in ("evals.csv", "train.csv", "trajectories.csv"):
-        assert _rows(rdir / name) == _rows(whole / "method-d" / "seed-0" / name), name
+        assert csv_rows(rdir / name) == csv_rows(whole / "method-d" / "seed-0" / name), name
 
 
 def test_a_csv_append_on_a_full_disk_keeps_whole_rows(small_disk: Path) -> None:
     path = small_disk / "evals.csv"
-    log = store.CsvLog(path, ("a", "b"))
+    log = CsvLog(path, ("a", "b"))
     log.append([{"a": 1, "b": 0.5}])
     good = path.read_bytes()
     _fill(small_disk, 0)
@@ -194,15 +169,13 @@ def _copy(whole: Path, out: Path, seed: int = 0, done: bool = True) -> Path:
 
 
 def _refused(out: Path, fragment: str, *extra: str) -> str:
-    before = _digest(out)
-    r = CliRunner().invoke(
-        app, ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", *SETS, *extra]
-    )
+    before = tree_digest(out)
+    r = run_in_process(out, "method-d", "--seed", "0", sets=[*SETS, *extra])
     lines = r.stderr.strip().splitlines()
     assert r.exit_code == 2, r.stderr
     assert len(lines) == 1 and lines[0].startswith("error: "), lines
     assert fragment in lines[0], lines[0]
-    assert _digest(out) == before  # nothing trained over, nothing deleted
+    assert tree_digest(out) == before  # nothing trained over, nothing deleted
     return lines[0]
 
 
@@ -256,45 +229,28 @@ def test_done_without_a_network_and_a_deleted_checkpoint_are_refused(
 def test_a_damaged_run_with_force_is_moved_aside_not_deleted(tmp_path: Path, whole: Path) -> None:
     rdir = _copy(whole, tmp_path)
     (rdir / "target.pt").unlink()
-    kept = _digest(rdir)
-    r = CliRunner().invoke(
-        app,
-        ["run", "method-d", "--seed", "0", "--out", str(tmp_path), "--no-progress", *SETS]
-        + ["--force"],
-    )
+    kept = tree_digest(rdir)
+    r = run_in_process(tmp_path, "method-d", "--seed", "0", "--force", sets=SETS)
     assert r.exit_code == 0, r.stderr
     (old,) = [p for p in rdir.parent.iterdir() if p.name.startswith("seed-0.old-")]
-    assert _digest(old) == kept
-    assert _rows(rdir / "evals.csv") == _rows(whole / "method-d" / "seed-0" / "evals.csv")
+    assert tree_digest(old) == kept
+    assert csv_rows(rdir / "evals.csv") == csv_rows(whole / "method-d" / "seed-0" / "evals.csv")
 
 
-# --- the kernels' build lock ---------------------------------------------------------------------
+def test_a_write_error_that_is_no_disk_fault_keeps_its_own_exception(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An OSError without an errno is no disk fault: it passes through as itself (it was once
+    raised as None, a TypeError that hid it)."""
+    log = CsvLog(tmp_path / "evals.csv", ["test"])
+    log.append([{"test": 1}])
 
+    def broken(fd: int) -> None:
+        raise OSError("an OSError without an errno")
 
-def test_a_build_lock_left_by_a_killed_process_does_not_hang_the_next(tmp_path: Path) -> None:
-    """torch's own baton is a file that a SIGKILL leaves behind (then every later build check
-    waits for it forever); the runs use one on flock, which dies with its process."""
-    import torch.utils.cpp_extension as cpp_extension
-
-    from dqnrobot.experiment import faults
-
-    faults.guard_kernel_build()
-    assert cpp_extension.FileBaton is faults._FlockBaton
-    lock = tmp_path / "lock"
-    code = (
-        "import sys, time; from dqnrobot.experiment.faults import _FlockBaton; "
-        f"assert _FlockBaton({str(lock)!r}).try_acquire(); print('held', flush=True); "
-        "time.sleep(60)"
-    )
-    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    assert holder.stdout.readline().strip() == "held"
-    assert lock.is_file()  # what torch's own baton waits on
-    assert not faults._FlockBaton(str(lock)).try_acquire()  # held by a live process: wait
-    holder.send_signal(signal.SIGKILL)
-    holder.wait()
-    assert lock.is_file()  # left behind, as by torch's baton
-    faults._FlockBaton(str(lock)).wait()  # returns: the holder is dead
-    baton = faults._FlockBaton(str(lock))
-    assert baton.try_acquire()
-    baton.release()
-    assert not lock.exists()
+    monkeypatch.setattr(os, "fsync", broken)
+    with pytest.raises(OSError, match="without an errno"):
+        log.append([{"test": 2}])
+    monkeypatch.undo()
+    log.close()
+    assert (tmp_path / "evals.csv").read_text() == "test\n1\n"  # the half-written row is cut off

@@ -9,7 +9,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pandas as pd
 import pytest
-from test_report import NUM_TESTS, build_good, write_run
+from synthetic import NUM_TESTS, build_good, write_run
 
 from dqnrobot.analysis import figures
 from dqnrobot.analysis.results import load_evals, load_trajectories

@@ -10,13 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from protocols import ONE_SHORT_TEST, as_sets
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = [
-    "--set", "warmup_steps=60", "--set", "test_interval=40", "--set", "num_tests=1",
-    "--set", "test_max_steps=10", "--set", "replay_capacity=500", "--set", "batch_size=8",
-    "--set", "train_max_steps=50",
-]  # fmt: skip
 
 
 def _torch_pin() -> str:
@@ -62,7 +58,7 @@ def test_a_wheel_in_a_fresh_venv_runs_a_method_from_another_folder(tmp_path: Pat
     )
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    env = {**os.environ, "DQNROBOT_FUSED": "0"}  # no kernel build for this one run
+    env = {**os.environ, "DQNROBOT_KERNELS": "0"}  # no kernel build for this one run
     where = subprocess.check_output(
         [python, "-c", "import dqnrobot, torch; print(dqnrobot.__file__); print(torch.__file__)"],
         cwd=elsewhere, env=env, text=True,
@@ -71,7 +67,7 @@ def test_a_wheel_in_a_fresh_venv_runs_a_method_from_another_folder(tmp_path: Pat
     assert all(Path(w).is_relative_to(purelib) for w in where), where
     subprocess.run(
         [venv / "bin" / "dqnrobot", "run", "method-d", "--seeds", "1", "--out", "out",
-         "--no-progress", *TINY],
+         "--no-progress", *as_sets(ONE_SHORT_TEST)],
         cwd=elsewhere, env=env, check=True, capture_output=True, text=True,
     )  # fmt: skip
     assert (elsewhere / "out" / "method-d" / "seed-0" / "DONE").is_file()

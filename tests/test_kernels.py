@@ -1,6 +1,6 @@
-"""The CPU engine's C++ kernels (agent/engine/csrc, loaded and self-checked by
-agent/engine/kernels.py) give the plain operators' numbers bit for bit, and without them the same
-numbers come from the plain operators (agent/engine/ops.py)."""
+"""The CPU engine's C++ kernels (agent/engine/csrc, loaded by agent/engine/kernels.py and
+self-checked by agent/engine/checks.py) give the plain operators' numbers bit for bit, and without
+them the same numbers come from the plain operators (agent/engine/ops.py)."""
 
 import warnings
 
@@ -8,8 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from dqnrobot.agent.engine import cpu, kernels, ops
-from dqnrobot.agent.engine.kernels import CHECKS
+from dqnrobot.agent.engine import checks, cpu, kernels, ops
+from dqnrobot.agent.engine.checks import CHECKS
 
 CL = torch.channels_last
 
@@ -18,7 +18,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _reference_pool_relu(x: torch.Tensor) -> torch.Tensor:
+def _torch_pool_relu(x: torch.Tensor) -> torch.Tensor:
     return torch.relu(F.max_pool2d(x, 2))
 
 
@@ -35,7 +35,7 @@ def test_pool_relu_forward_and_backward_match_aten_bit_for_bit(
     x = x.to(dtype).contiguous(memory_format=CL)
     a = x.clone().requires_grad_(True)
     b = x.clone().requires_grad_(True)
-    ya, yb = ops.pool_relu(a), _reference_pool_relu(b)
+    ya, yb = ops.pool_relu(a), _torch_pool_relu(b)
     assert ya.shape == yb.shape == (shape[0], shape[1], shape[2] // 2, shape[3] // 2)
     assert torch.equal(ya, yb)
     assert ya.is_contiguous(memory_format=CL)
@@ -48,19 +48,19 @@ def test_pool_relu_forward_and_backward_match_aten_bit_for_bit(
 
 def test_pool_relu_passes_nan_on_like_aten() -> None:
     x = torch.tensor([[[[1.0, float("nan")], [3.0, -1.0]]]]).contiguous(memory_format=CL)
-    assert torch.isnan(ops.pool_relu(x)).all() and torch.isnan(_reference_pool_relu(x)).all()
+    assert torch.isnan(ops.pool_relu(x)).all() and torch.isnan(_torch_pool_relu(x)).all()
 
 
 def test_pool_relu_without_grad_keeps_no_argmax() -> None:
     x = torch.randn(2, 4, 6, 6).contiguous(memory_format=CL)
     with torch.no_grad():
         y = ops.pool_relu(x)
-    assert y.grad_fn is None and torch.equal(y, _reference_pool_relu(x))
+    assert y.grad_fn is None and torch.equal(y, _torch_pool_relu(x))
 
 
 def test_pool_relu_hands_other_layouts_to_aten() -> None:
     x = torch.randn(2, 4, 6, 6)  # NCHW: not the kernel's layout
-    assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
+    assert torch.equal(ops.pool_relu(x), _torch_pool_relu(x))
     assert ops.pool_relu(x.double()).dtype == torch.float64
 
 
@@ -112,7 +112,7 @@ def test_without_kernels_the_network_gives_the_same_numbers(monkeypatch) -> None
     x = torch.randint(0, 256, (8, 2, 30, 50), dtype=torch.uint8)
     q_fast, grads_fast = _network_run(net, x)
     monkeypatch.setattr(kernels, "ENABLED", False)
-    assert kernels.module() is None and not kernels.ok("pool_relu")
+    assert kernels.module() is None and not checks.ok("pool_relu")
     q_plain, grads_plain = _network_run(net, x)
     assert torch.equal(q_fast, q_plain)
     for a, b in zip(grads_fast, grads_plain, strict=True):
@@ -134,7 +134,7 @@ def test_a_failed_build_warns_once_and_falls_back(monkeypatch) -> None:
         assert kernels.module() is None  # tried once only
     assert len(caught) == 1 and "no compiler here" in str(caught[0].message)
     x = torch.randn(2, 3, 4, 4).contiguous(memory_format=CL)
-    assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
+    assert torch.equal(ops.pool_relu(x), _torch_pool_relu(x))
 
 
 def test_scale_pixels_is_the_three_operator_conversion() -> None:
@@ -161,7 +161,7 @@ def test_pips_ninja_is_found_without_an_activated_venv(monkeypatch) -> None:
 
 # ---------------------------------------------------------------------------- first layer (AMX)
 amx_only = pytest.mark.skipif(
-    not kernels.ok("first_layer_amx", "second_layer_amx", "linear_amx"),
+    not checks.ok("first_layer_amx", "second_layer_amx", "linear_amx"),
     reason="no AMX-BF16 here (or an AMX kernel failed its check)",
 )
 
@@ -170,7 +170,7 @@ def _first_layer(
     pixels: torch.Tensor, w: torch.Tensor, b: torch.Tensor, amx: bool, monkeypatch, grad_scale=0.01
 ):
     """first_layer's output and its weight and bias gradients, with or without the AMX kernels."""
-    monkeypatch.setattr(kernels, "AMX_ENABLED", amx)
+    monkeypatch.setattr(checks, "AMX_ENABLED", amx)
     w = w.clone().requires_grad_(True)
     b = b.clone().requires_grad_(True)
     y = ops.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1.0 / 255.0)
@@ -208,9 +208,9 @@ def test_first_layer_in_one_amx_pass_follows_the_nan_rules(monkeypatch) -> None:
     b = torch.zeros(32)
     pixels = torch.randint(0, 256, (4, 2, 30, 50), dtype=torch.uint8)
     with torch.no_grad():
-        monkeypatch.setattr(kernels, "AMX_ENABLED", True)
+        monkeypatch.setattr(checks, "AMX_ENABLED", True)
         got = ops.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
-        monkeypatch.setattr(kernels, "AMX_ENABLED", False)
+        monkeypatch.setattr(checks, "AMX_ENABLED", False)
         want = ops.first_layer(pixels, w.to(torch.bfloat16), b.to(torch.bfloat16), 1 / 255)
     assert got.grad_fn is None
     nan = want.isnan()
@@ -223,7 +223,7 @@ def test_first_layer_of_other_shapes_is_first_conv_and_pool_relu() -> None:
     w = (torch.randn(32, 2, 8, 8) * 0.05).to(torch.bfloat16)
     b = torch.zeros(32, dtype=torch.bfloat16)
     x = (pixels.to(torch.bfloat16) * (1 / 255)).contiguous(memory_format=CL)
-    want = _reference_pool_relu(F.conv2d(x, w, b))
+    want = _torch_pool_relu(F.conv2d(x, w, b))
     assert torch.equal(ops.first_layer(pixels, w, b, 1 / 255), want)
 
 
@@ -275,7 +275,7 @@ def test_the_network_with_and_without_amx_gives_the_same_numbers(monkeypatch) ->
     x = torch.randint(0, 256, (32, 2, 30, 50), dtype=torch.uint8)
     runs = []
     for amx in (True, False):
-        monkeypatch.setattr(kernels, "AMX_ENABLED", amx)
+        monkeypatch.setattr(checks, "AMX_ENABLED", amx)
         runs.append(_network_run(net, x))
     (q_amx, g_amx), (q_ref, g_ref) = runs
     assert torch.equal(q_amx, q_ref)
@@ -285,7 +285,7 @@ def test_the_network_with_and_without_amx_gives_the_same_numbers(monkeypatch) ->
 
 # ---------------------------------------------------------------------------- RMSProp
 rmsprop_only = pytest.mark.skipif(
-    not kernels.ok("rmsprop", "rmsprop_bf16_grads"),
+    not checks.ok("rmsprop", "rmsprop_bf16_grads"),
     reason="the one-pass RMSProp is not used here (no MKL sqrt, or it failed its check)",
 )
 
@@ -300,11 +300,11 @@ def test_one_pass_rmsprop_is_torchs_step_bit_for_bit(monkeypatch, by_hand: bool)
     monkeypatch.setattr(cpu, "BY_HAND", by_hand)
     memory = _random_memory(400, 400)
     batches = [memory.sample(32) for _ in range(60)]
-    passed = kernels.check_results()
+    passed = checks.check_results()
     runs = []
     for one_pass in (True, False):  # False: optimizer.step() itself
         off = {"rmsprop": "off", "rmsprop_bf16_grads": "off"}
-        monkeypatch.setattr(kernels, "_results", passed if one_pass else {**passed, **off})
+        monkeypatch.setattr(checks, "_results", passed if one_pass else {**passed, **off})
         learner = DQNLearner(load_config("method-d"), seed=0)
         losses = [learner.update(b) for b in batches]
         engine = learner.engine
@@ -333,7 +333,7 @@ def test_second_layer_in_one_amx_pass_is_the_same_bits(
     grad = (torch.randn(batch, 32, 2, 7, generator=g) * 0.01).to(torch.bfloat16)
     runs = []
     for amx in (True, False):
-        monkeypatch.setattr(kernels, "AMX_ENABLED", amx)
+        monkeypatch.setattr(checks, "AMX_ENABLED", amx)
         xs, ws, bs = (t.clone().requires_grad_(True) for t in (x, w, b))
         y = ops.second_layer(xs, ws, bs)
         y.backward(grad.contiguous(memory_format=CL))
@@ -399,7 +399,7 @@ def test_linear_gradients_on_amx_are_mm_bit_for_bit(m: int, n: int, k: int) -> N
 
 # ---------------------------------------------------------------------------- self-checks
 def test_every_kernel_passes_its_self_check_or_says_why_not() -> None:
-    results = kernels.run_checks(warn=False)
+    results = checks.run_checks(warn=False)
     assert set(results) == set(CHECKS)
     for name, outcome in results.items():
         assert outcome == "ok" or outcome.startswith(("no AMX", "this torch has no")), name
@@ -409,14 +409,14 @@ def test_a_kernel_that_differs_is_named_once_and_left_out(monkeypatch) -> None:
     monkeypatch.setitem(CHECKS, "pool_relu", lambda: "forward differ")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        results = kernels.run_checks()
+        results = checks.run_checks()
     assert results["pool_relu"] == "forward differ"
     lines = [str(w.message) for w in caught if "pool_relu" in str(w.message)]
     assert len(lines) == 1 and "using the operators" in lines[0]
-    monkeypatch.setattr(kernels, "_results", results)
-    assert not kernels.ok("pool_relu")
+    monkeypatch.setattr(checks, "_results", results)
+    assert not checks.ok("pool_relu")
     x = torch.randn(2, 3, 4, 4).contiguous(memory_format=CL)
-    assert torch.equal(ops.pool_relu(x), _reference_pool_relu(x))
+    assert torch.equal(ops.pool_relu(x), _torch_pool_relu(x))
 
 
 def test_the_build_name_carries_the_torch_version_and_its_place(monkeypatch) -> None:
@@ -429,3 +429,38 @@ def test_the_build_name_carries_the_torch_version_and_its_place(monkeypatch) -> 
     monkeypatch.setattr(torch, "__file__", "/elsewhere/site-packages/torch/__init__.py")
     other = kernels.build_name()
     assert other != name and other.rsplit("_", 1)[0] == name.rsplit("_", 1)[0]
+
+
+# ---------------------------------------------------------------------------- build lock
+def test_a_build_lock_left_by_a_killed_process_does_not_hang_the_next(tmp_path) -> None:
+    """torch's own baton is a file that a SIGKILL leaves behind (then every later build check
+    waits for it forever); loading the kernels installs one on flock, which dies with its
+    process."""
+    import signal
+    import subprocess
+    import sys
+
+    import torch.utils.cpp_extension as cpp_extension
+
+    assert kernels.module() is not None  # loading took the guard
+    assert cpp_extension.FileBaton is kernels._FlockBaton
+    kernels.guard_build_lock()  # again: idempotent
+    assert cpp_extension.FileBaton is kernels._FlockBaton
+    lock = tmp_path / "lock"
+    code = (
+        "import sys, time; from dqnrobot.agent.engine.kernels import _FlockBaton; "
+        f"assert _FlockBaton({str(lock)!r}).try_acquire(); print('held', flush=True); "
+        "time.sleep(60)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    assert lock.is_file()  # what torch's own baton waits on
+    assert not kernels._FlockBaton(str(lock)).try_acquire()  # held by a live process: wait
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    assert lock.is_file()  # left behind, as by torch's baton
+    kernels._FlockBaton(str(lock)).wait()  # returns: the holder is dead
+    baton = kernels._FlockBaton(str(lock))
+    assert baton.try_acquire()
+    baton.release()
+    assert not lock.exists()

@@ -2,32 +2,22 @@
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from protocols import as_sets, tiny
-from typer.testing import CliRunner
+from helpers import csv_rows, run_in_process
+from protocols import THREE_TESTS_NO_PROBE, as_sets
 
 from dqnrobot.agent.engine import select
-from dqnrobot.cli import app
 from dqnrobot.config import load_config
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_checkpoint
 from dqnrobot.experiment.loop import run_test, train_seed
 
 # 200 warm-up steps, then 3 tests 50 steps apart: 350 steps and 150 minibatch updates.
-TINY = tiny(
-    num_tests=3,
-    probe_starts=False,  # the probe has tests of its own (test_probe.py); here it only costs
-)
-
-
-def rows(path: Path, drop: tuple[str, ...] = ("wall_time",)) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+TINY = THREE_TESTS_NO_PROBE
 
 
 @pytest.fixture(scope="module")
@@ -77,11 +67,11 @@ def test_a_run_writes_every_file_of_the_layout(method_b_run) -> None:
 
 def test_evals_and_trajectories_agree(method_b_run) -> None:
     rdir, config, _ = method_b_run
-    evals = rows(rdir / "evals.csv", drop=())
+    evals = csv_rows(rdir / "evals.csv", drop=())
     assert [int(r["test"]) for r in evals] == [1, 2, 3]
     assert [int(r["step"]) for r in evals] == [250, 300, 350]
     assert all(float(r["wall_time"]) > 0 for r in evals)
-    traj = rows(rdir / "trajectories.csv")
+    traj = csv_rows(rdir / "trajectories.csv")
     for e in evals:
         mine = [t for t in traj if t["test"] == e["test"]]
         steps = int(e["steps"])
@@ -112,7 +102,7 @@ def test_the_last_test_is_driven_by_the_saved_target_network(method_b_run) -> No
     rdir, config, _ = method_b_run
     learner = DQNLearner(config, 0)
     learner.target.load_state_dict(torch.load(rdir / "model.pt", weights_only=True)["target"])
-    last = [t for t in rows(rdir / "trajectories.csv") if t["test"] == "3"]
+    last = [t for t in csv_rows(rdir / "trajectories.csv") if t["test"] == "3"]
     env = make_run_env(config, config.test_max_steps)
     total, steps, _, again = run_test(
         env, learner, int(last[0]["start_index"]), _test_reset_seed(0, 3)
@@ -125,7 +115,7 @@ def test_the_last_test_is_driven_by_the_saved_target_network(method_b_run) -> No
 
 def test_train_csv_has_one_row_per_learning_episode(method_b_run) -> None:
     rdir, config, _ = method_b_run
-    train = rows(rdir / "train.csv")
+    train = csv_rows(rdir / "train.csv")
     assert len(train) >= 2
     assert [int(r["episode"]) for r in train] == list(range(len(train)))
     ends = [int(r["step"]) for r in train]
@@ -146,27 +136,14 @@ def test_same_seed_gives_identical_files_and_another_seed_does_not(
     tmp_path: Path, method_b_run
 ) -> None:
     rdir, _, _ = method_b_run
-    cli = CliRunner()
     for seed in (0, 1):
-        r = cli.invoke(
-            app,
-            [
-                "run",
-                "method-b",
-                "--seed",
-                str(seed),
-                "--out",
-                str(tmp_path),
-                "--no-progress",
-                *as_sets(TINY),
-            ],
-        )
+        r = run_in_process(tmp_path, "method-b", "--seed", str(seed), sets=as_sets(TINY))
         assert r.exit_code == 0, r.stderr
     again = tmp_path / "method-b" / "seed-0"
     for name in ("evals.csv", "train.csv", "trajectories.csv"):
-        assert rows(again / name) == rows(rdir / name), name
-    other = rows(tmp_path / "method-b" / "seed-1" / "trajectories.csv")
-    assert other != rows(rdir / "trajectories.csv")
+        assert csv_rows(again / name) == csv_rows(rdir / name), name
+    other = csv_rows(tmp_path / "method-b" / "seed-1" / "trajectories.csv")
+    assert other != csv_rows(rdir / "trajectories.csv")
 
 
 def test_profit_sharing_rewrites_the_rewards_before_a_collision(tmp_path: Path) -> None:
@@ -176,7 +153,7 @@ def test_profit_sharing_rewrites_the_rewards_before_a_collision(tmp_path: Path) 
     for method in ("method-b", "method-d"):
         config = load_config(method, None, [*TINY, "num_tests=1"])
         rdir = train_seed(config, 0, tmp_path / method / "seed-0")
-        ckpt = store.load_checkpoint(rdir / "checkpoint.pt")
+        ckpt = load_checkpoint(rdir / "checkpoint.pt")
         rewards = {round(float(r), 4) for r in ckpt["memory"]["rewards"].numpy()}
         found[method] = rewards
         assert -20.0 in rewards  # collisions happened
@@ -188,9 +165,11 @@ def test_method_f_switches_profit_sharing_off_after_its_test(tmp_path: Path) -> 
     config = load_config("method-f", None, [*TINY, "ps_until_test=2"])
     assert config.profit_sharing and config.best_target_reuse
     rdir = train_seed(config, 0, tmp_path / "method-f" / "seed-0")
-    ckpt = store.load_checkpoint(rdir / "checkpoint.pt")
+    ckpt = load_checkpoint(rdir / "checkpoint.pt")
     assert ckpt["sharing"]["enabled"] is False
-    assert ckpt["reuse"]["best_reward"] == max(float(r["reward"]) for r in rows(rdir / "evals.csv"))
+    assert ckpt["reuse"]["best_reward"] == max(
+        float(r["reward"]) for r in csv_rows(rdir / "evals.csv")
+    )
     best = torch.load(rdir / "model.pt", weights_only=True)["best_target"]
     assert best is not None and set(best) == set(ckpt["learner"]["target"])
 
@@ -199,7 +178,7 @@ def test_best_target_reuse_fires_as_the_rule_says(tmp_path: Path) -> None:
     """With threshold 1 the best target comes back after every test below a positive best."""
     config = load_config("method-c", None, [*TINY, "num_tests=4", "reuse_threshold=1.0"])
     rdir = train_seed(config, 3, tmp_path / "method-c" / "seed-3")
-    evals = rows(rdir / "evals.csv")
+    evals = csv_rows(rdir / "evals.csv")
     best = None
     for r in evals:
         reward = float(r["reward"])

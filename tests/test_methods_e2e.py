@@ -9,21 +9,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from protocols import as_sets, tiny
-from typer.testing import CliRunner
+from helpers import run_in_process
+from protocols import TWO_TESTS_100_APART, as_sets
 
 from dqnrobot import layout
-from dqnrobot.cli import app
-
-# 200 warm-up steps, then 2 tests 100 steps apart (with a target sync on each).
-TINY = tiny(
-    test_interval=100,
-    num_tests=2,
-    target_update_interval=100,
-    test_max_steps=40,
-    train_max_steps=None,
-    ps_until_test=1,  # only method-f turns Profit Sharing on, so only it switches it off
-)
 
 
 def _header(path: Path) -> tuple[str, ...]:
@@ -46,9 +35,7 @@ def _header(path: Path) -> tuple[str, ...]:
 def test_every_method_runs_and_writes_the_layout(
     method: str, switches: dict, tmp_path: Path
 ) -> None:
-    args = ["run", method, "--seed", "0", "--out", str(tmp_path), "--no-progress"]
-    args += as_sets(TINY)
-    result = CliRunner().invoke(app, args)
+    result = run_in_process(tmp_path, method, "--seed", "0", sets=as_sets(TWO_TESTS_100_APART))
     assert result.exit_code == 0, result.output
 
     rdir = tmp_path / method / "seed-0"

@@ -12,9 +12,9 @@ from engines import FAST_PRECISIONS
 from gymnasium.utils.env_checker import check_env
 
 from dqnrobot.config import CAMERA_PRESETS, load_config
-from dqnrobot.env import RobotEnv
+from dqnrobot.env import RobotEnv, world_options
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.envs import make_run_env, world_options
+from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.world.camera import BODY_RGB, mount_geometry
 from dqnrobot.world.physics import FORWARD, TURN_LEFT
 
@@ -32,10 +32,12 @@ def test_defaults_are_the_decided_values() -> None:
     assert {k: getattr(c, k) for k in CAMERA_PRESETS["webots"]} == CAMERA_PRESETS["webots"]
     geo = world_options(c)["camera_geometry"]
     assert (geo.hfov_deg, geo.horizon_row, geo.height, geo.forward) == (45.0, 15.0, 0.145, -0.06)
-    # RobotEnv's own mounts stay the first reading, "ours": a run's config.json without the
-    # camera keys (made before they existed) ran with it
+    # mount_geometry's own mounts stay the first reading, "ours"; a run's config.json without
+    # the camera or restart keys (made before they existed) ran with it and restarts "road"
     old = load_config("method-b", overrides=["camera_preset=ours"])
     assert world_options(old)["camera_geometry"] == mount_geometry("body")
+    bare = world_options({"camera": "body"})
+    assert bare["camera_geometry"] == mount_geometry("body") and bare["restart_heading"] == "road"
 
 
 def test_a_preset_sets_the_camera_keys_and_a_key_beside_it_wins() -> None:

@@ -1,6 +1,6 @@
-"""`dqnrobot bench orders` (dqnrobot/bench/orders.py): on a CPU with AMX-BF16 the documented order
-of each kernel family's sums gives oneDNN's bits on every probe output, and the rejected orders
-do not; the fp32 model of one tile op is the one the module describes."""
+"""`dqnrobot bench orders` (dqnrobot/agent/engine/orders/): on a CPU with AMX-BF16 the documented
+order of each kernel family's sums gives oneDNN's bits on every probe output, and the rejected
+orders do not; the fp32 model of one tile op is the one orders/arithmetic.py describes."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from dqnrobot.bench import orders
+from dqnrobot.agent.engine import orders
 from dqnrobot.cli import app
 from dqnrobot.errors import DqnRobotError
 
@@ -65,7 +65,7 @@ def test_the_documented_order_gives_onednns_bits_and_the_rejected_ones_do_not(
     line = orders.describe(result)
     assert result.confirmed, line
     assert any(c.mismatches > 0 for c in result.candidates if not c.documented), line
-    # the orders belong to oneDNN's AMX kernels: the reference ran those
+    # the orders belong to oneDNN's AMX kernels: the operator ran those
     assert result.onednn and all("amx" in impl for impl in result.onednn), result.onednn
 
 

@@ -7,10 +7,10 @@ import json
 from pathlib import Path
 
 import pytest
-from protocols import tiny
+from protocols import ONE_TEST_NO_PROBE
 
 from dqnrobot import layout
-from dqnrobot.agent.engine import select
+from dqnrobot.agent.engine import cpuinfo, select
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
@@ -18,7 +18,7 @@ from dqnrobot.experiment.loop import train_seed
 from dqnrobot.experiment.precision import pin_precision
 from dqnrobot.experiment.runner import run_methods
 
-TINY = tiny(num_tests=1, probe_starts=False)
+TINY = ONE_TEST_NO_PROBE
 
 
 def _record(rdir: Path) -> dict:
@@ -47,7 +47,7 @@ def test_auto_is_bf16_exactly_where_its_update_runs_natively() -> None:
 def test_a_capped_isa_counts_as_a_cpu_without_amx(monkeypatch, env: dict[str, str]) -> None:
     for key, value in env.items():
         monkeypatch.setenv(key, value)
-    assert not select.cpu_features()["AMX-BF16"]
+    assert not cpuinfo.cpu_features()["AMX-BF16"]
     got = select.resolve_precision("auto")
     assert got.precision == "fp32-fast" and "AMX-BF16" in got.why
     learner = DQNLearner(load_config("method-d"), seed=0)

@@ -3,14 +3,14 @@ survives: written by the loop, read by the report, and without any effect on the
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from protocols import tiny
-from test_report import METHODS, NUM_TESTS, build_good, write_run
+from helpers import TIMES, csv_rows
+from protocols import TWO_SHORT_TESTS
+from synthetic import METHODS, NUM_TESTS, build_good, write_run
 
 from dqnrobot import layout
 from dqnrobot.agent.replay import ReplayMemory
@@ -18,7 +18,7 @@ from dqnrobot.analysis.claims import evaluate_claims
 from dqnrobot.analysis.report import write_report
 from dqnrobot.analysis.results import load_probe, probe_scores
 from dqnrobot.config import load_config
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_checkpoint
 from dqnrobot.experiment.loop import train_seed
 from dqnrobot.layout import find_runs
 from dqnrobot.world.physics import Physics, RobotSpec
@@ -26,23 +26,7 @@ from dqnrobot.world.reversal import starts_needing_reversal, survives_without_re
 from dqnrobot.world.track import load_track
 
 # 64 warm-up steps, then 2 tests 32 steps apart; test runs of at most 15 steps.
-TINY = tiny(
-    warmup_steps=64,
-    test_interval=32,
-    num_tests=2,
-    target_update_interval=32,
-    replay_capacity=500,
-    test_max_steps=15,
-    train_max_steps=60,
-)
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return [
-            {k: v for k, v in r.items() if k not in ("wall_time", "seconds")}
-            for r in csv.DictReader(f)
-        ]
+TINY = TWO_SHORT_TESTS
 
 
 def test_the_figure8_starts_that_only_reversing_survives_are_the_four_facing_the_loop_wall() -> (
@@ -84,7 +68,7 @@ def test_the_probe_drives_every_test_start_at_every_test(probed) -> None:
 def test_the_probe_changes_nothing_the_training_writes(probed) -> None:
     on, off = probed
     for name in (layout.EVALS_CSV, layout.TRAIN_CSV, layout.TRAJECTORIES_CSV):
-        assert _rows(on / name) == _rows(off / name), name
+        assert csv_rows(on / name, drop=TIMES) == csv_rows(off / name, drop=TIMES), name
 
 
 def test_the_paper_test_run_is_one_of_the_probes_episodes(probed) -> None:
@@ -117,7 +101,7 @@ def test_collisions_that_are_not_terminal_bootstrap_through_the_recovery(tmp_pat
     )
     rdir = tmp_path / "method-b" / "seed-0"
     train_seed(config, 0, rdir)
-    ckpt = store.load_checkpoint(rdir / layout.CHECKPOINT_PT)
+    ckpt = load_checkpoint(rdir / layout.CHECKPOINT_PT)
     memory = ReplayMemory(config.replay_capacity)
     memory.load_state_dict(ckpt["memory"])
     n = len(memory)

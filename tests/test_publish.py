@@ -3,14 +3,14 @@ numbers, the same report and the same evaluation, and counts as finished for the
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
-from test_probe import TINY  # 2 tests of a few dozen steps, the probe on
+from helpers import files_digest, run_in_process
+from protocols import TWO_SHORT_TESTS, as_sets
 from typer.testing import CliRunner
 
 from dqnrobot import layout
@@ -18,12 +18,13 @@ from dqnrobot.analysis import results as res
 from dqnrobot.analysis.report import write_report
 from dqnrobot.cli import app
 from dqnrobot.config import load_config
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_target_network_state
 from dqnrobot.experiment.evaluate import evaluate_method
+from dqnrobot.experiment.files import move_aside
 from dqnrobot.experiment.loop import train_seed
 from dqnrobot.experiment.publish import publish
 
-SETS = [a for s in TINY for a in ("--set", s)]
+SETS = as_sets(TWO_SHORT_TESTS)  # 2 tests of a few dozen steps, the probe on
 _PUBLISHED = (
     "config.json",
     "evals.csv",
@@ -35,19 +36,11 @@ _PUBLISHED = (
 )
 
 
-def _cli(*args: str) -> str:
-    if args[0] == "run":
-        args = (*args, *SETS)
-    r = CliRunner().invoke(app, list(args))
-    assert r.exit_code == 0, r.output
-    return r.output
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """method-c, seeds 0 and 1, evaluated on the figure 8 (in this process: no pool to start)."""
     out = tmp_path_factory.mktemp("trained")
-    config = load_config("method-c", None, TINY)
+    config = load_config("method-c", None, TWO_SHORT_TESTS)
     for seed in (0, 1):
         train_seed(config, seed, layout.run_dir(out, "method-c", seed), method="method-c")
     evaluate_method("method-c", track="figure8", results=out)
@@ -63,14 +56,6 @@ def _tables(results: Path) -> dict[str, pd.DataFrame]:
         "probe": res.load_probe(runs),
         "eval": res.load_eval(results, "method-c", "figure8"),
         "eval_traj": res.load_eval_trajectories(results, "method-c", "figure8"),
-    }
-
-
-def _digest(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
     }
 
 
@@ -155,15 +140,16 @@ def test_a_published_run_is_skipped_as_finished_and_evaluates_the_same(
     for rdir in out.glob("method-c/seed-*"):
         for name in ("checkpoint.pt", "model.pt"):  # what a fresh clone lacks
             (rdir / name).unlink()
-    before = _digest(out)
-    r = CliRunner().invoke(
-        app, ["run", "method-c", "--seeds", "2", "--out", str(out), "--no-progress", *SETS]
-    )
+    before = files_digest(out)
+    r = run_in_process(out, "method-c", "--seeds", "2", sets=SETS)
     assert r.exit_code == 0, r.output
     assert r.output.count("finished") == 2 and "skipped" in r.output
-    assert _digest(out) == before
+    assert files_digest(out) == before
     old = pd.read_csv(out / "method-c" / "eval-figure8.csv")
-    _cli("evaluate", "method-c", "--track", "figure8", "--results", str(out))
+    r = CliRunner().invoke(
+        app, ["evaluate", "method-c", "--track", "figure8", "--results", str(out)]
+    )
+    assert r.exit_code == 0, r.output
     pd.testing.assert_frame_equal(pd.read_csv(out / "method-c" / "eval-figure8.csv"), old)
     # The new plain trajectories replace the published twin: one copy, the new one.
     assert (out / "method-c" / "eval-figure8-trajectories.csv").is_file()
@@ -185,18 +171,14 @@ def test_a_linked_run_is_published_where_it_lives_skipped_and_moved_aside_alone(
     # git adds the link itself and the run's files where they live, never a path through it
     assert done.files[0] == link
     assert set(done.files[1:]) == {run / n for n in _PUBLISHED}
-    before = _digest(tmp_path / "base")
-    r = CliRunner().invoke(
-        app,
-        ["run", "method-c", "--seeds", "1", "--out", str(tmp_path / "cell"), "--no-progress"]
-        + SETS,
-    )
+    before = files_digest(tmp_path / "base")
+    r = run_in_process(tmp_path / "cell", "method-c", "--seeds", "1", sets=SETS)
     assert r.exit_code == 0, r.output
     assert "seed 0: finished" in r.output and "skipped" in r.output
     # --force moves the link aside, not the run it points at
-    moved = store.move_aside(link)
+    moved = move_aside(link)
     assert moved.is_symlink() and not link.exists()
-    assert _digest(tmp_path / "base") == before
+    assert files_digest(tmp_path / "base") == before
 
 
 def test_unfinished_runs_are_left_alone_and_old_runs_get_their_target(
@@ -206,14 +188,14 @@ def test_unfinished_runs_are_left_alone_and_old_runs_get_their_target(
     shutil.copytree(trained, out)
     unfinished = out / "method-c" / "seed-1"
     (unfinished / "DONE").unlink()
-    kept = _digest(unfinished)
+    kept = files_digest(unfinished)
     old = out / "method-c" / "seed-0"
     (old / "target.pt").unlink()  # a run made before target.pt existed
     done = publish(out)
     assert done.runs == [old] and done.unfinished == [unfinished]
-    assert _digest(unfinished) == kept
+    assert files_digest(unfinished) == kept
     want = torch.load(old / "model.pt", weights_only=True)["target"]
-    got = store.load_target_network_state(old / "target.pt")
+    got = load_target_network_state(old / "target.pt")
     for k, v in got.items():
         assert torch.equal(v, want[k].bfloat16().float())
 

@@ -6,7 +6,7 @@ Workers' disks are not shared: where the test may (root), the cluster runs in it
 namespace with an empty tmpfs over the driver's folder, so a task that read or wrote the driver's
 results folder directly would find nothing there, and whatever it wrote there would be seen
 (the test asks the nodes what they see at the end). The nodes and the drivers listen on loopback
-only (tests/test_ray_loopback.py has the check).
+only (tests/ray_listeners.py has the check).
 
 No wait has a fixed total: a wait fails only when nothing has moved (the results folder's files,
 the CPU time of the cluster's training tasks) for a stall period sized after this machine's pace
@@ -16,8 +16,6 @@ longer. ~2 min on 2 cores.
 
 from __future__ import annotations
 
-import csv
-import hashlib
 import json
 import os
 import shutil
@@ -31,34 +29,37 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from protocols import CLI, as_sets, tiny
-from test_cli_errors import RING  # a valid course, put where only the driver can read it
+from helpers import RING, evals_rows, run_command, run_digest
+from protocols import THREE_TESTS, as_sets
 
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_checkpoint
 
 pytest.importorskip("ray")
-from test_ray_loopback import beyond_loopback, listeners  # noqa: E402 (it needs ray)
+psutil = pytest.importorskip("psutil")  # ray brings it along
+from ray_listeners import beyond_loopback, listeners  # noqa: E402 (it needs psutil)
 
 pytestmark = pytest.mark.slow
 
-TINY = tiny(num_tests=3)
-SETS = as_sets(TINY)
+SETS = as_sets(THREE_TESTS)
 HOST = Path(__file__).with_name("ray_cluster_host.py")
 #: The least stall period (s): Ray's start-up (a driver connecting, a task's process starting)
 #: moves nothing that the watch sees, and does not follow the training's pace.
 STALL_MIN = 120
-#: Added to the stall period while a removed node's runs wait to be sent out again: Ray declares
-#: a node dead only when its health checks have failed (by default every 3 s, 5 failures, each
-#: waiting up to 10 s for an answer, so up to ~65 s, longer on a loaded machine), and then starts
-#: a fresh worker process; nothing the watch sees moves meanwhile (measured: one CI rehearsal on
-#: the 2-core Xeon with two trainings beside it stalled > 120 s there and passed on rerun).
+#: Added to the stall period once the worker node is removed. The driver hears of the lost task
+#: within seconds (its connections to the node's killed processes break; measured 3-6 s to the
+#: driver's end on the 2-core Xeon with two trainings beside it), but the run sent out again
+#: starts in a fresh worker process, which moves nothing the watch sees, and Ray declares the node
+#: itself dead only after its health checks have failed (every 3 s, 5 failures, each waiting up
+#: to 10 s). The stalls seen in CI rehearsals (> 120 s, then 300 s) fit a frozen worker that
+#: outlived its node (tests/ray_cluster_host.py: ``_remove``), which Ray finds lost only when its
+#: gRPC keepalive gives up (measured 356 s).
 NODE_DEATH_ALLOWANCE = 180
 
 
 def _env() -> dict[str, str]:
     # The test cluster runs without token authentication (Cluster(enable_token_auth=False)): its
-    # drivers must be told so.
-    return {**os.environ, "OMP_NUM_THREADS": "1", "RAY_AUTH_MODE": "disabled"}
+    # drivers must be told so (conftest.py has set one thread for every process already).
+    return {**os.environ, "RAY_AUTH_MODE": "disabled"}
 
 
 class Cluster:
@@ -119,9 +120,9 @@ def reference(base: Path) -> tuple[Path, float]:
     """The same runs on the local process pool, one thread each, as the cluster's tasks run; and
     the seconds they took."""
     out = base / "local"
-    cmd = [*CLI, "run", "method-d", "--seeds", "3", "--jobs", "2", "--out", str(out)]
+    cmd = run_command(out, "method-d", "--seeds", "3", "--jobs", "2", sets=SETS)
     t0 = time.monotonic()
-    subprocess.run([*cmd, "--no-progress", *SETS], check=True, env=_env(), timeout=600)
+    subprocess.run(cmd, check=True, env=_env(), timeout=600)
     return out, time.monotonic() - t0
 
 
@@ -138,19 +139,7 @@ def stall(reference: tuple[Path, float]) -> float:
 
 
 def _driver(c: Cluster, out: Path, *args: str) -> list[str]:
-    return [*CLI, "run", *args, "--backend", "ray", "--address", c.address, "--out", str(out)] + [
-        "--no-progress",
-        *SETS,
-    ]
-
-
-def _evals(rdir: Path) -> list[dict[str, str]]:
-    with open(rdir / "evals.csv", newline="") as f:
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
-
-
-def _digest(rdir: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(rdir.iterdir())}
+    return run_command(out, *args, "--backend", "ray", "--address", c.address, sets=SETS)
 
 
 def _cpu_seconds(pids: list[int]) -> int:
@@ -243,12 +232,22 @@ def _task_workers(root: int) -> list[int]:
     return found
 
 
+def _stopped(pid: int) -> bool:
+    """Whether the process ``pid`` runs no more code of its own: stopped, in the kernel (a
+    parent whose vfork child was stopped before it could exec waits there), or gone."""
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    return state not in ("R", "S")
+
+
 def _same_as_local(out: Path, local: Path, seeds: range) -> None:
     for seed in seeds:
         rdir, ref = out / "method-d" / f"seed-{seed}", local / "method-d" / f"seed-{seed}"
         assert (rdir / "DONE").is_file(), rdir
         assert sorted(p.name for p in rdir.iterdir()) == sorted(p.name for p in ref.iterdir())
-        assert _evals(rdir) == _evals(ref), rdir
+        assert evals_rows(rdir) == evals_rows(ref), rdir
 
 
 def test_the_test_cluster_listens_on_loopback_only(cluster: Cluster) -> None:
@@ -306,9 +305,9 @@ def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
     _wait(proc, finished_and_resumable, "finished run beside an unfinished one", watch)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done = {r: _digest(r) for r in runs if (r / "DONE").is_file()}
+    done = {r: run_digest(r) for r in runs if (r / "DONE").is_file()}
     held = {
-        r: store.load_checkpoint(r / "checkpoint.pt")["test"]
+        r: load_checkpoint(r / "checkpoint.pt")["test"]
         for r in runs
         if r not in done and (r / "checkpoint.pt").is_file()
     }
@@ -317,7 +316,7 @@ def test_a_killed_driver_resumes_from_the_last_checkpoint_it_received(
     assert code == 0, err
     for rdir in done:  # nothing finished is trained again
         assert f"method-d {rdir.name.replace('-', ' ')}: finished (" in err
-        assert _digest(rdir) == done[rdir]
+        assert run_digest(rdir) == done[rdir]
     for rdir, test in held.items():  # each unfinished run goes on from the last checkpoint held
         key = f"method-d {rdir.name.replace('-', ' ')}"
         assert f"{key}: resumed from its checkpoint of test {test} " in err, err
@@ -348,11 +347,6 @@ def test_a_run_that_fails_only_on_the_worker_is_one_line_and_the_others_finish(
     assert not (out / "ringed" / "seed-0" / "DONE").exists()
 
 
-@pytest.mark.skip(
-    reason="known hang, to be fixed: since Ray is pinned to loopback (RAY_ENABLE_WINDOWS_OR_OSX_"
-    "CLUSTER=0), the driver in 2 of 5 runs of this test never heard that the removed node's "
-    "task was lost (nothing moved for 300 s; 2026-12-18 CI rehearsals under load)"
-)
 def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
     cluster: Cluster, local: Path, stall: float
 ) -> None:
@@ -366,11 +360,15 @@ def test_a_dead_node_takes_only_its_runs_which_finish_on_the_other(
         text=True,
     )
     # A checkpoint has come back and a run trains on the worker node: freeze that run's process
-    # (so that it cannot finish while the node goes down), then kill the node's processes.
+    # (so that it cannot finish while the node goes down), then kill all the node's processes,
+    # the frozen one too (tests/ray_cluster_host.py: `remove`).
     _wait(proc, lambda: list(out.glob("method-d/seed-*/checkpoint.pt")), "checkpoint", watch)
     _wait(proc, lambda: _task_workers(cluster.worker_raylet), "task on the worker node", watch)
-    for pid in _task_workers(cluster.worker_raylet):
+    frozen = _task_workers(cluster.worker_raylet)
+    for pid in frozen:
         os.kill(pid, signal.SIGSTOP)
+    # A SIGSTOP lands asynchronously (later still on a loaded machine): wait until it has.
+    _wait(proc, lambda: all(_stopped(pid) for pid in frozen), "frozen task process", watch)
     assert cluster.ask("remove") == "removed"
     watch.stall += NODE_DEATH_ALLOWANCE
     err = _finish(proc, watch)

@@ -1,11 +1,10 @@
 """Ray on loopback only: every TCP or UDP socket that a Ray process started by the project (the
 backend's local ``ray.init``) or by its tests (tests/ray_cluster_host.py) listens on is bound to
 127.0.0.1 or ::1, never to this machine's network address nor to all of its addresses. The test
-cluster's own check is in tests/test_ray_cluster.py; this module holds the helper it uses."""
+cluster's own check is in tests/test_ray_cluster.py; the helpers are in tests/ray_listeners.py."""
 
 from __future__ import annotations
 
-import ipaddress
 import os
 import subprocess
 import sys
@@ -16,6 +15,8 @@ import pytest
 
 pytest.importorskip("ray")  # ray brings psutil along (its thirdparty_files)
 psutil = pytest.importorskip("psutil")
+
+from ray_listeners import is_loopback, listeners  # noqa: E402 (it needs psutil)
 
 from dqnrobot.experiment.backends import ray as backend  # noqa: E402
 
@@ -32,42 +33,9 @@ ray.shutdown()
 """
 
 
-def _loopback(ip: str) -> bool:
-    a = ipaddress.ip_address(ip.split("%")[0])
-    if isinstance(a, ipaddress.IPv6Address) and a.ipv4_mapped is not None:
-        a = a.ipv4_mapped  # ::ffff:127.0.0.1
-    return a.is_loopback
-
-
-def listeners(*roots: int) -> list[tuple[int, str, str, int]]:
-    """(pid, process name, address, port) of every TCP socket in LISTEN and every UDP socket
-    bound without a peer, of the processes ``roots`` and everything under them."""
-    found = []
-    for root in roots:
-        try:
-            top = psutil.Process(root)
-            procs = [top, *top.children(recursive=True)]
-        except psutil.NoSuchProcess:
-            continue
-        for p in procs:
-            try:
-                conns, name = p.net_connections(kind="inet"), p.name()
-            except (psutil.NoSuchProcess, psutil.ZombieProcess):
-                continue
-            for c in conns:
-                if c.status == psutil.CONN_LISTEN or (c.type == 2 and not c.raddr):  # SOCK_DGRAM
-                    found.append((p.pid, name, c.laddr.ip, c.laddr.port))
-    return found
-
-
-def beyond_loopback(*roots: int) -> list[tuple[int, str, str, int]]:
-    """The ``listeners`` of ``roots`` bound to anything but loopback."""
-    return [x for x in listeners(*roots) if not _loopback(x[2])]
-
-
 def test_the_loopback_check_itself_tells_loopback_from_the_rest() -> None:
-    assert _loopback("127.0.0.1") and _loopback("::1") and _loopback("::ffff:127.0.0.1")
-    assert not _loopback("0.0.0.0") and not _loopback("::") and not _loopback("192.0.2.2")
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("::ffff:127.0.0.1")
+    assert not is_loopback("0.0.0.0") and not is_loopback("::") and not is_loopback("192.0.2.2")
 
 
 def test_a_cluster_address_on_loopback_is_told_from_the_others() -> None:
@@ -103,7 +71,7 @@ def test_the_backends_local_ray_listens_on_loopback_only(tmp_path: Path) -> None
         names = {name for _, name, _, _ in seen}
         # the check saw Ray's servers (it would pass on a process that listens on nothing)
         assert {"gcs_server", "raylet"} <= names, seen
-        assert [x for x in seen if not _loopback(x[2])] == [], seen
+        assert [x for x in seen if not is_loopback(x[2])] == [], seen
     finally:
         proc.stdin.close()
         try:

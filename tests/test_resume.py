@@ -3,8 +3,6 @@ changes are refused with one clear line; the store's files are written atomicall
 
 from __future__ import annotations
 
-import csv
-import hashlib
 import os
 import random
 import signal
@@ -16,51 +14,32 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from protocols import CLI, as_sets, tiny
-from typer.testing import CliRunner
+from helpers import TIMES, csv_rows, files_digest, run_command, run_in_process
+from protocols import FOUR_TESTS, as_sets
 
 from dqnrobot import layout
-from dqnrobot.cli import app
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_checkpoint, save_checkpoint
+from dqnrobot.experiment.files import (
+    CsvLog,
+    RunLock,
+    atomic_write_json,
+    atomic_write_text,
+    truncate_to,
+)
 
 # 4 tests: the first checkpoint comes at step 250, then 150 more steps to kill in.
-TINY = tiny(num_tests=4)
-SETS = as_sets(TINY)
-
-
-def _run_method_d(out: Path, *extra: str):
-    """``dqnrobot run method-d --seed 0`` of the TINY protocol into ``out``, in this process."""
-    return CliRunner().invoke(
-        app, ["run", "method-d", "--seed", "0", "--out", str(out), "--no-progress", *SETS, *extra]
-    )
-
-
-def _env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1"}
-
-
-def _cli(out: Path, *extra: str, method: str = "method-d") -> list[str]:
-    return [*CLI, "run", method, "--seed", "0", "--out", str(out), "--no-progress", *SETS, *extra]
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
-
-
-def _digest(root: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(root.rglob("*"))
-        if p.is_file()
-    }
+SETS = as_sets(FOUR_TESTS)
+#: ``dqnrobot run``'s methods and seed here (``run_command``, ``run_in_process``).
+METHOD_D_SEED_0 = ("method-d", "--seed", "0")
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("whole")
-    subprocess.run(_cli(out), check=True, env=_env(), capture_output=True, timeout=300)
+    subprocess.run(
+        run_command(out, *METHOD_D_SEED_0, sets=SETS), check=True, capture_output=True, timeout=300
+    )
     return out / "method-d" / "seed-0"
 
 
@@ -68,7 +47,8 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
     tmp_path: Path, uninterrupted: Path
 ) -> None:
     rdir = tmp_path / "method-d" / "seed-0"
-    proc = subprocess.Popen(_cli(tmp_path), env=_env(), stderr=subprocess.PIPE)
+    cmd = run_command(tmp_path, *METHOD_D_SEED_0, sets=SETS)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 240
     while not (rdir / "checkpoint.pt").is_file():
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -80,21 +60,19 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert not (rdir / "DONE").exists()
-    ckpt = store.load_checkpoint(rdir / "checkpoint.pt")
+    ckpt = load_checkpoint(rdir / "checkpoint.pt")
     assert 250 <= ckpt["step"] < 400
 
-    r = subprocess.run(_cli(tmp_path), env=_env(), capture_output=True, text=True, timeout=300)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert (rdir / "DONE").is_file()
     for name in ("evals.csv", "train.csv", "trajectories.csv"):
-        assert _rows(rdir / name) == _rows(uninterrupted / name), name
+        assert csv_rows(rdir / name) == csv_rows(uninterrupted / name), name
     # the probe's rows too, but for its wall times
-    probe = [{k: v for k, v in r.items() if k != "seconds"} for r in _rows(rdir / "probe.csv")]
-    whole = [
-        {k: v for k, v in r.items() if k != "seconds"} for r in _rows(uninterrupted / "probe.csv")
-    ]
+    probe = csv_rows(rdir / "probe.csv", drop=TIMES)
+    whole = csv_rows(uninterrupted / "probe.csv", drop=TIMES)
     assert probe == whole and len(probe) == 4 * 24
-    assert len(_rows(rdir / "evals.csv")) == 4
+    assert len(csv_rows(rdir / "evals.csv")) == 4
     a = torch.load(rdir / "model.pt", weights_only=True)
     b = torch.load(uninterrupted / "model.pt", weights_only=True)
     for part in ("online", "target", "best_target"):
@@ -107,23 +85,25 @@ def test_a_finished_run_is_skipped_and_force_moves_it_aside(
 ) -> None:
     out = tmp_path / "results"
     _finished(out, uninterrupted)
-    before = _digest(out)
-    r = _run_method_d(out)
+    before = files_digest(out)
+    r = run_in_process(out, *METHOD_D_SEED_0, sets=SETS)
     assert r.exit_code == 0, r.stderr
     assert "method-d seed 0: finished" in r.stderr and "skipped" in r.stderr
-    assert _digest(out) == before
+    assert files_digest(out) == before
 
-    r = _run_method_d(out, "--force")
+    r = run_in_process(out, *METHOD_D_SEED_0, "--force", sets=SETS)
     assert r.exit_code == 0, r.stderr
     old = [p for p in (out / "method-d").iterdir() if p.name.startswith("seed-0.old-")]
     assert len(old) == 1 and f"moved {out / 'method-d' / 'seed-0'} aside" in r.stderr
     # The old run is kept byte for byte; the new one is the same seed, so the same results.
-    assert _digest(old[0]) == {
+    assert files_digest(old[0]) == {
         k[len("method-d/seed-0/") :]: v
         for k, v in before.items()
         if k.startswith("method-d/seed-0/")
     }
-    assert _rows(out / "method-d" / "seed-0" / "evals.csv") == _rows(uninterrupted / "evals.csv")
+    assert csv_rows(out / "method-d" / "seed-0" / "evals.csv") == csv_rows(
+        uninterrupted / "evals.csv"
+    )
 
 
 def test_a_finished_run_of_another_config_is_not_taken_for_this_one(
@@ -132,13 +112,13 @@ def test_a_finished_run_of_another_config_is_not_taken_for_this_one(
     """A finished quick run must not be skipped as if it were the paper's protocol."""
     out = tmp_path / "results"
     _finished(out, uninterrupted)
-    before = _digest(out)
-    r = _run_method_d(out, "--set", "num_tests=5")
+    before = files_digest(out)
+    r = run_in_process(out, *METHOD_D_SEED_0, sets=[*SETS, "--set", "num_tests=5"])
     assert r.exit_code == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
     assert "holds a finished run with another config: num_tests (4 -> 5)" in lines[0]
-    assert _digest(out) == before
+    assert files_digest(out) == before
 
 
 def _finished(out: Path, uninterrupted: Path) -> Path:
@@ -166,39 +146,40 @@ def test_a_corrupt_checkpoint_is_an_error_naming_the_file(
     ckpt.write_bytes(
         {"truncated": data[: len(data) // 2], "garbage": b"\x00junk" * 100, "empty": b""}[damage]
     )
-    before = _digest(tmp_path)
-    r = _run_method_d(tmp_path)
+    before = files_digest(tmp_path)
+    r = run_in_process(tmp_path, *METHOD_D_SEED_0, sets=SETS)
     assert r.exit_code == 2
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: checkpoint ")
     assert str(ckpt) in lines[0] and "corrupt" in lines[0]
-    assert _digest(tmp_path) == before  # never a silent fresh start
+    assert files_digest(tmp_path) == before  # never a silent fresh start
 
 
 def test_an_unfinished_run_of_another_config_is_refused(
     tmp_path: Path, uninterrupted: Path
 ) -> None:
     _unfinished(tmp_path, uninterrupted)
-    before = _digest(tmp_path)
-    r = _run_method_d(tmp_path, "--set", "epsilon=0.1")
+    before = files_digest(tmp_path)
+    r = run_in_process(tmp_path, *METHOD_D_SEED_0, sets=[*SETS, "--set", "epsilon=0.1"])
     assert r.exit_code == 2
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ")
     assert "another config: epsilon (0.2 -> 0.1)" in lines[0] and "--force" in lines[0]
-    assert _digest(tmp_path) == before
+    assert files_digest(tmp_path) == before
 
 
 def test_a_second_process_on_the_same_run_names_the_pid_holding_it(tmp_path: Path) -> None:
     rdir = layout.run_dir(tmp_path, "method-d", 0)
-    with store.RunLock(rdir):
-        r = subprocess.run(_cli(tmp_path), env=_env(), capture_output=True, text=True, timeout=120)
+    with RunLock(rdir):
+        cmd = run_command(tmp_path, *METHOD_D_SEED_0, sets=SETS)
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2
         lines = r.stderr.splitlines()
         assert len(lines) == 1, lines
         assert lines[0].startswith("error: ") and f"pid {os.getpid()}" in lines[0]
         assert not rdir.exists()
     # Released (as the kernel does when a holder dies), the folder can be locked again.
-    with store.RunLock(rdir) as lock:
+    with RunLock(rdir) as lock:
         assert lock.path.read_text().strip() == str(os.getpid())
     assert not lock.path.exists()  # a clean release leaves no lock file behind
 
@@ -206,16 +187,16 @@ def test_a_second_process_on_the_same_run_names_the_pid_holding_it(tmp_path: Pat
 def test_a_lock_held_by_a_killed_process_does_not_block(tmp_path: Path) -> None:
     rdir = layout.run_dir(tmp_path, "method-d", 0)
     code = (
-        "import sys, time; from dqnrobot.experiment.store import RunLock; "
+        "import sys, time; from dqnrobot.experiment.files import RunLock; "
         f"RunLock({str(rdir)!r}).acquire(); print('locked', flush=True); time.sleep(60)"
     )
     holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "locked"
     with pytest.raises(DqnRobotError, match=f"pid {holder.pid}"):
-        store.RunLock(rdir).acquire()
+        RunLock(rdir).acquire()
     holder.send_signal(signal.SIGKILL)
     holder.wait()
-    with store.RunLock(rdir):
+    with RunLock(rdir):
         pass
 
 
@@ -223,16 +204,16 @@ def test_resume_cuts_the_csvs_back_to_the_checkpoint_and_refuses_shorter_ones(
     tmp_path: Path,
 ) -> None:
     path = tmp_path / "log.csv"
-    log = store.CsvLog(path, ("a", "b"))
+    log = CsvLog(path, ("a", "b"))
     log.append([{"a": 1, "b": 0.1}, {"a": 2, "b": float("nan")}])
     size = log.size()
     log.append([{"a": 3, "b": True}])
     log.close()
     assert path.read_text() == "a,b\n1,0.1\n2,\n3,1\n"
-    store.truncate_to(path, size)
+    truncate_to(path, size)
     assert path.read_text() == "a,b\n1,0.1\n2,\n"
     with pytest.raises(DqnRobotError, match="shorter"):
-        store.truncate_to(path, size + 1)
+        truncate_to(path, size + 1)
 
 
 def test_checkpoint_round_trip_is_weights_only_and_exact(tmp_path: Path) -> None:
@@ -250,10 +231,10 @@ def test_checkpoint_round_trip_is_weights_only_and_exact(tmp_path: Path) -> None
         "none": None,
     }
     path = tmp_path / "checkpoint.pt"
-    store.save_checkpoint(path, state)
+    save_checkpoint(path, state)
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temp file left
     torch.load(path, weights_only=True)  # loadable without arbitrary unpickling
-    back = store.load_checkpoint(path)
+    back = load_checkpoint(path)
     assert back["obs"].dtype == np.uint8 and np.array_equal(back["obs"], state["obs"])
     random.setstate(back["python"])
     drawn = random.random()
@@ -269,8 +250,8 @@ def test_checkpoint_round_trip_is_weights_only_and_exact(tmp_path: Path) -> None
 
 def test_atomic_write_replaces_whole_files(tmp_path: Path) -> None:
     path = tmp_path / "config.json"
-    store.atomic_write_json(path, {"b": 1, "a": [1, 2]})
+    atomic_write_json(path, {"b": 1, "a": [1, 2]})
     assert path.read_text() == '{\n  "a": [\n    1,\n    2\n  ],\n  "b": 1\n}\n'
-    store.atomic_write_text(path, "x")
+    atomic_write_text(path, "x")
     assert path.read_text() == "x"
     assert [p.name for p in tmp_path.iterdir()] == ["config.json"]

@@ -2,28 +2,21 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import pytest
-from protocols import tiny
+from helpers import evals_rows
+from protocols import TWO_TESTS_NO_PROBE
 
 from dqnrobot import layout
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
 from dqnrobot.experiment.backends.base import Bars, Job, threads_per_job
+from dqnrobot.experiment.files import atomic_write_json
+from dqnrobot.experiment.record import config_record, read_config_record
 from dqnrobot.experiment.runner import run_methods
 
-TINY = tiny(
-    num_tests=2,
-    probe_starts=False,  # the probe has tests of its own (test_probe.py); here it only costs
-)
-
-
-def _evals(rdir: Path) -> list[dict[str, str]]:
-    with open(rdir / "evals.csv", newline="") as f:
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
+TINY = TWO_TESTS_NO_PROBE
 
 
 def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
@@ -33,9 +26,7 @@ def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
     # Seed 2 is an unfinished run of this config whose checkpoint is broken: it must fail alone.
     bad = layout.run_dir(tmp_path, "method-b", 2)
     bad.mkdir(parents=True)
-    store.atomic_write_json(
-        bad / "config.json", store.config_record(config.to_dict(), "method-b", 2, None)
-    )
+    atomic_write_json(bad / "config.json", config_record(config.to_dict(), "method-b", 2, None))
     (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
 
     with pytest.raises(DqnRobotError, match=r"^1 of 3 runs failed: method-b seed 2$"):
@@ -47,9 +38,9 @@ def test_seeds_train_in_parallel_and_a_failed_seed_does_not_stop_the_others(
     for seed in (0, 1):
         rdir = layout.run_dir(tmp_path, "method-b", seed)
         assert layout.is_done(rdir)
-        assert [r["test"] for r in _evals(rdir)] == ["1", "2"]
+        assert [r["test"] for r in evals_rows(rdir)] == ["1", "2"]
         assert not layout.lock_path(rdir).exists()
-    assert _evals(layout.run_dir(tmp_path, "method-b", 0)) != _evals(
+    assert evals_rows(layout.run_dir(tmp_path, "method-b", 0)) != evals_rows(
         layout.run_dir(tmp_path, "method-b", 1)
     )
     assert not layout.is_done(bad)
@@ -105,9 +96,9 @@ def test_the_ray_backend_gives_the_same_results_as_local_processes(tmp_path: Pat
         local, remote = (layout.run_dir(tmp_path / k, "method-d", seed) for k in ("local", "ray"))
         assert layout.is_done(remote)
         assert sorted(p.name for p in remote.iterdir()) == sorted(p.name for p in local.iterdir())
-        assert _evals(remote) == _evals(local)
+        assert evals_rows(remote) == evals_rows(local)
         assert not layout.lock_path(remote).exists()
-    assert _evals(layout.run_dir(tmp_path / "ray", "method-d", 0)) != _evals(
+    assert evals_rows(layout.run_dir(tmp_path / "ray", "method-d", 0)) != evals_rows(
         layout.run_dir(tmp_path / "ray", "method-d", 1)
     )
 
@@ -130,7 +121,7 @@ def test_several_methods_share_one_pool_and_are_checked_before_anything_is_writt
         "method-c/seed-1",
     ]
     for rdir in trained:
-        record = store.read_config_record(rdir)
+        record = read_config_record(rdir)
         assert record["config"]["camera"] == ("nobody" if "method-a" in str(rdir) else "body")
         assert record["config"]["best_target_reuse"] == ("method-c" in str(rdir))
         assert layout.is_done(rdir)

@@ -13,9 +13,6 @@ the CPU's speed. ~1.5-2 min on 2 cores."""
 
 from __future__ import annotations
 
-import csv
-import hashlib
-import os
 import random
 import signal
 import subprocess
@@ -25,19 +22,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from protocols import CLI, as_sets, tiny
+from helpers import csv_rows, run_command, run_digest
+from protocols import SIX_TESTS_NO_PROBE, as_sets
 
 METHODS = ["method-a", "method-b", "method-c", "method-d"]
 SEEDS = 2  # 4 methods x 2 seeds = 8 runs
-TINY = tiny(
-    warmup_steps=100,
-    num_tests=6,
-    replay_capacity=1000,
-    test_max_steps=40,
-    # the probe's episodes sit between a test's rows and its checkpoint: without them the kills,
-    # timed from the first write, land around checkpoints (test_resume.py resumes the probe)
-    probe_starts=False,
-)
+SETS = as_sets(SIX_TESTS_NO_PROBE)
 #: The kinds of moment, shuffled (see the module's docstring): their counts do not depend on luck.
 MOMENTS = ["start-up"] * 5 + ["training"] * 10 + ["checkpoint"] * 5
 KILLS = len(MOMENTS)
@@ -46,15 +36,7 @@ STALL = 300
 
 
 def _cmd(out: Path) -> list[str]:
-    sets = as_sets(TINY)
-    return [*CLI, "run", *METHODS, "--seeds", str(SEEDS), "--jobs", "2", "--out", str(out)] + [
-        "--no-progress",
-        *sets,
-    ]
-
-
-def _env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1"}
+    return run_command(out, *METHODS, "--seeds", str(SEEDS), "--jobs", "2", sets=SETS)
 
 
 def _runs(out: Path) -> list[Path]:
@@ -119,7 +101,7 @@ def _reference(out: Path, log: Path) -> Pace:
     start_up, marks = None, _progress(out)
     seen: dict[str, list[int]] = {}  # run -> the mtimes of its checkpoints, as they come
     with open(log, "w") as err:
-        proc = subprocess.Popen(_cmd(out), env=_env(), stdout=err, stderr=err)
+        proc = subprocess.Popen(_cmd(out), stdout=err, stderr=err)
         while proc.poll() is None:
             now = time.monotonic()
             if _progress(out) != marks:
@@ -165,15 +147,6 @@ def _wait_for_a_moment(proc: subprocess.Popen, out: Path, kind: str, u: float, p
     return proc.poll() is None
 
 
-def _rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(f)]
-
-
-def _digest(rdir: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(rdir.iterdir())}
-
-
 @pytest.mark.slow
 def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
     tmp_path: Path,
@@ -192,7 +165,7 @@ def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
         attempts += 1
         log = tmp_path / f"attempt-{attempts}.err"
         with open(log, "w") as err:
-            proc = subprocess.Popen(_cmd(out), env=_env(), stderr=err)
+            proc = subprocess.Popen(_cmd(out), stderr=err)
             if _wait_for_a_moment(proc, out, kind, rng.random(), pace):
                 kids = _children(proc.pid)
                 proc.send_signal(signal.SIGKILL)
@@ -211,9 +184,9 @@ def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
         assert proc.returncode == -signal.SIGKILL, text
         for rdir in _runs(out):
             if (rdir / "DONE").is_file():
-                finished.setdefault(rdir, _digest(rdir))
+                finished.setdefault(rdir, run_digest(rdir))
 
-    r = subprocess.run(_cmd(out), env=_env(), capture_output=True, text=True, timeout=600)
+    r = subprocess.run(_cmd(out), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     resumes += r.stderr.count(": resumed from its checkpoint of test ")
     skipped = r.stderr.count(": finished (")
@@ -225,7 +198,7 @@ def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
     )
     assert resumes >= 3, "the kills never landed after a checkpoint: the soak tested nothing"
     for rdir, files in finished.items():
-        assert _digest(rdir) == files, f"{rdir} was finished and then trained again"
+        assert run_digest(rdir) == files, f"{rdir} was finished and then trained again"
     for rdir in _runs(out):
         ref = whole / rdir.relative_to(out)
         # no temporary file of a killed writer is left, no lock file of a killed runner
@@ -233,7 +206,7 @@ def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
         assert sorted(p.name for p in rdir.iterdir()) == sorted(p.name for p in ref.iterdir())
         assert (rdir / "config.json").read_bytes() == (ref / "config.json").read_bytes()
         for name in ("evals.csv", "train.csv", "trajectories.csv"):
-            assert _rows(rdir / name) == _rows(ref / name), (rdir, name)
+            assert csv_rows(rdir / name) == csv_rows(ref / name), (rdir, name)
         a = torch.load(rdir / "model.pt", weights_only=True)
         b = torch.load(ref / "model.pt", weights_only=True)
         for part in ("online", "target"):

@@ -4,13 +4,11 @@ their sections in REPORT.md, on synthetic probes whose answers are known."""
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
-from test_report import NUM_TESTS, build_good, write_run
+from synthetic import build_good, with_probe, write_run
 
 from dqnrobot import layout
 from dqnrobot.analysis.figures import plot_starts
@@ -27,34 +25,6 @@ from dqnrobot.analysis.starts import (
 from dqnrobot.layout import find_runs
 
 REVERSAL = (9, 13, 17, 21)
-
-
-def with_probe(run: Path, reward: Callable[[int, int], float], draw: int | None = None) -> None:
-    """Give ``run`` a probe.csv with ``reward(test, start)`` from each of the 24 starts, and make
-    its evals.csv the probe's reward at the drawn start (as the loop's are); ``draw``: the start
-    every test drew instead of write_run's."""
-    rows = [
-        {
-            "test": t,
-            "step": 100 * t,
-            "start_index": i,
-            "reward": reward(t, i),
-            "steps": 3 if i in (9, 21) else 30,
-            "collided": i in (9, 21),
-            "far_share": 0.5,
-            "seconds": 0.01,
-        }
-        for t in range(1, NUM_TESTS + 1)
-        for i in range(24)
-    ]
-    pd.DataFrame(rows).to_csv(run / layout.PROBE_CSV, index=False)
-    ev = pd.read_csv(run / layout.EVALS_CSV)
-    if draw is not None:
-        ev["start_index"] = draw
-    ev["reward"] = [
-        reward(int(t), int(i)) for t, i in zip(ev["test"], ev["start_index"], strict=True)
-    ]
-    ev.to_csv(run / layout.EVALS_CSV, index=False)
 
 
 def _rows(text: str, header: str) -> list[str]:

@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers import files_digest, run_study, study_in_process
 from protocols import STUDY_SET
-from test_resume import _digest
 from typer.testing import CliRunner
 
 from dqnrobot.cli import app
@@ -36,13 +36,7 @@ where = { gamma = "0.9" }
 
 @pytest.fixture(scope="module")
 def study_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, object]:
-    root = tmp_path_factory.mktemp("study")
-    file = root / "tiny.toml"
-    file.write_text(TINY_STUDY)
-    out = root / "out"
-    r = CliRunner().invoke(app, ["study", str(file), "--out", str(out), "--no-progress"])
-    assert r.exit_code == 0, r.output
-    return file, out, r
+    return run_study(TINY_STUDY, tmp_path_factory.mktemp("study") / "tiny.toml")
 
 
 def test_the_grid_is_every_level_with_the_extra_methods() -> None:
@@ -79,10 +73,10 @@ def test_a_study_trains_every_cell_into_the_usual_layout(study_run) -> None:
     assert cfg["config"]["gamma"] == 0.5 and cfg["config"]["far_distance"] == 0.15
     assert cfg["config"]["num_tests"] == 2 and cfg["protocol"] == "quick"
     # a rerun skips every finished run and changes no file
-    before = _digest(out)
-    again = CliRunner().invoke(app, ["study", str(file), "--out", str(out), "--no-progress"])
+    before = files_digest(out)
+    again = study_in_process(file, out)
     assert again.exit_code == 0 and again.output.count("skipped") == 3
-    assert _digest(out) == before
+    assert files_digest(out) == before
 
 
 def test_report_study_writes_claims_by_cell_and_the_figures(study_run) -> None:
@@ -117,7 +111,7 @@ def test_a_bad_study_file_is_one_line_and_writes_nothing(tmp_path: Path, change,
     file = tmp_path / "bad.toml"
     file.write_text(change(TINY_STUDY))
     out = tmp_path / "out"
-    r = CliRunner().invoke(app, ["study", str(file), "--out", str(out), "--no-progress"])
+    r = study_in_process(file, out)
     assert r.exit_code == 2
     lines = r.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], r.output

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import run_study
 from protocols import STUDY_SET
-from typer.testing import CliRunner
 
 from dqnrobot.analysis.camera_view import (
     CLASSES,
@@ -26,7 +26,6 @@ from dqnrobot.analysis.camera_view import (
 from dqnrobot.analysis.claims import claim_c6, final_net_values
 from dqnrobot.analysis.results import reversal_starts
 from dqnrobot.analysis.study_report import render_study
-from dqnrobot.cli import app
 from dqnrobot.config import CAMERA_PRESETS, paper_defaults
 from dqnrobot.experiment.evaluate import evaluate_method
 from dqnrobot.experiment.publish import publish
@@ -106,12 +105,7 @@ def test_c6_for_another_method_and_c5_from_the_starts_needing_no_reversing(
 
 @pytest.fixture(scope="module")
 def camera_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("camera-study")
-    file = root / "cams.toml"
-    file.write_text(CAMERA_STUDY)
-    out = root / "out"
-    r = CliRunner().invoke(app, ["study", str(file), "--out", str(out), "--no-progress"])
-    assert r.exit_code == 0, r.output
+    file, out, _ = run_study(CAMERA_STUDY, tmp_path_factory.mktemp("camera-study") / "cams.toml")
     return file, out
 
 

@@ -19,6 +19,8 @@ How the CPU computes this function fast, with the same numbers, is the engine's 
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -97,5 +99,5 @@ class QNetwork(nn.Module):
                 f"got {tuple(x.shape)}"
             )
         # Scale inside the network so uint8 and float callers see the same function.
-        x = x.to(self.features[0].weight.dtype) / 255.0
+        x = x.to(cast(nn.Conv2d, self.features[0]).weight.dtype) / 255.0
         return self.head(self.features(x))

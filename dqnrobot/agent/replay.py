@@ -94,7 +94,8 @@ class ReplayMemory:
         self._added = 0  # transitions ever added: the oldest alive is number _added - _size
         self._frames_written = 0  # absolute number of the next frame
         self._episode_open = False  # the next add continues an episode
-        self._last_ids = np.zeros(self.stack, dtype=np.int64)  # frames of the last next_obs
+        # frames of the last next_obs (int64 here, then int32 rows copied from _ids)
+        self._last_ids: np.ndarray = np.zeros(self.stack, dtype=np.int64)
         self._rng = np.random.default_rng(self.seed)
 
     # ------------------------------------------------------------------ size

@@ -60,7 +60,7 @@ class ProfitSharing:
         """Transitions held back, not yet released."""
         return len(self._pending)
 
-    def push(self, transition: Transition | tuple) -> list[Transition]:
+    def push(self, transition: Transition | tuple[Any, ...]) -> list[Transition]:
         """Take the newest transition; return those now ready for the replay memory, oldest first.
 
         Args:

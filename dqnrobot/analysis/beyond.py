@@ -126,6 +126,7 @@ def _escape_table(probe: pd.DataFrame, runs: list[Run], rev: tuple[int, ...]) ->
     ]
     for m in methods_of(runs):
         d = probe[probe["method"] == m]
+        seeds: list[int]
         cells, seeds = [], []
         for i in rev:
             e = Estimate.of(d[d["start_index"] == i].groupby("seed")["escaped"].mean().to_dict())
@@ -257,11 +258,11 @@ def drops_section(runs: list[Run]) -> list[str]:
     for s, d in per_run.items():
         w = d.in_windows(windows)
         one = ", ".join(map(str, d.tests[d.observed])) or "none"
-        prb = ", ".join(map(str, d.tests[d.probe])) or "none"
+        drops = ", ".join(map(str, d.tests[d.probe])) or "none"
         same = int((d.observed == d.reuse_fired).sum())
         lines.append(
             f"- seed {s}: one-start {one} ({int(d.observed[w].sum())} in {wtext}, "
-            f"{fmt(float(d.chance[w].sum()), 2)} expected); probe {prb}; best-target reuse "
+            f"{fmt(float(d.chance[w].sum()), 2)} expected); probe {drops}; best-target reuse "
             f"fired at exactly these one-start drops in {same} of {len(d.tests)} tests"
         )
     in_w = [d.in_windows(windows) for d in per_run.values()]

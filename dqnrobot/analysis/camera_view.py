@@ -14,11 +14,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from dqnrobot.world.camera import BODY_RGB, FLOOR_RGB, LINE_RGB, WALL_RGB
+
+if TYPE_CHECKING:
+    from dqnrobot.env import RobotEnv
 
 #: The classes counted, in the order of :func:`pixel_classes`' indices, and their colours.
 CLASSES: tuple[str, ...] = ("wall", "floor", "line", "body")
@@ -53,7 +56,7 @@ def start_frames(config: Mapping[str, Any], track: str | Path) -> list[np.ndarra
 
     env = make_run_env(config, 1, track=track)
     try:
-        base = env.unwrapped
+        base = cast("RobotEnv", env.unwrapped)
         return [base.camera.render(*pose) for pose in base.track.test_starts]
     finally:
         env.close()
@@ -70,7 +73,7 @@ def view_shares(
 def nearest_floor(config: Mapping[str, Any]) -> float:
     """Distance (m) ahead of the body's centre of the nearest floor the run's camera sees at
     its centre column (:attr:`dqnrobot.world.camera.MountGeometry.nearest_floor`)."""
-    from dqnrobot.experiment.envs import world_options
+    from dqnrobot.env import world_options
 
     return float(world_options(config)["camera_geometry"].nearest_floor)
 
@@ -78,7 +81,7 @@ def nearest_floor(config: Mapping[str, Any]) -> float:
 def above_horizon_share(config: Mapping[str, Any]) -> float:
     """The share of the frame's rows above the run's camera's horizon: always black (background
     or wall), whatever the pose."""
-    from dqnrobot.experiment.envs import world_options
+    from dqnrobot.env import world_options
     from dqnrobot.world.camera import IMAGE_HEIGHT
 
     return float(world_options(config)["camera_geometry"].horizon_row / IMAGE_HEIGHT)

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from dqnrobot.analysis import stats
-from dqnrobot.analysis.figures import ANALYSED_METHOD, TEST_COURSE
+from dqnrobot.analysis.experiment2 import ANALYSED_METHOD, TEST_COURSE
 from dqnrobot.analysis.results import (
     load_eval,
     load_eval_trajectories,
@@ -527,7 +527,7 @@ def _paper_probe(runs: list[Run]) -> pd.DataFrame | None:
     return None
 
 
-def test_scores(runs: list[Run], evals: pd.DataFrame) -> tuple[pd.DataFrame, str]:
+def scores_per_test(runs: list[Run], evals: pd.DataFrame) -> tuple[pd.DataFrame, str]:
     """(per-test scores, measure): the probe's where every run of (a)–(d) has one (low noise),
     else the paper's one test run per test."""
     probe = _paper_probe(runs)

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import matplotlib
 
@@ -33,6 +33,7 @@ from matplotlib.gridspec import GridSpec  # noqa: E402
 
 from dqnrobot.actions import NUM_ACTIONS, short_name  # noqa: E402
 from dqnrobot.analysis import stats  # noqa: E402
+from dqnrobot.analysis.experiment2 import ANALYSED_METHOD, TEST_COURSE  # noqa: E402
 from dqnrobot.analysis.results import (  # noqa: E402
     analysed_runs,
     load_eval_trajectories,
@@ -47,14 +48,16 @@ from dqnrobot.analysis.results import (  # noqa: E402
 from dqnrobot.analysis.starts import STARTS_FIGURE, start_matrix  # noqa: E402
 from dqnrobot.env import REWARD_FAR  # noqa: E402
 from dqnrobot.layout import PROBE_CSV, Q_COLUMNS, Run, track_stem  # noqa: E402
+from dqnrobot.world.camera import ray_segment_hits  # noqa: E402
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from dqnrobot.env import RobotEnv
 
 #: The test start every method's path in fig9 / fig11 / fig12 begins from (index into the course's
 #: ``test_starts``), when the Experiment-2 rollouts exist.
 FIXED_START = 0
-#: The method whose network Experiment 2 and Figs. 11–13 analyse (§6.2: "method (d)").
-ANALYSED_METHOD = "method-d"
-#: The unseen course of Experiment 2 (§6.2, Fig. 10).
-TEST_COURSE = "concave"
 FIGURE_NAMES = (
     "fig6_camera",
     "fig8_rewards",
@@ -104,7 +107,8 @@ def _draw_course(ax: Any, track: Any) -> None:
     w, h = track.arena
     ax.imshow(track.floor, origin="lower", extent=(0, w, 0, h), interpolation="nearest")
     segs = np.asarray(track.walls, dtype=float).reshape(-1, 2, 2)
-    ax.add_collection(LineCollection(segs, colors="black", linewidths=1.5))
+    # ignore: LineCollection takes an (N, 2, 2) array; matplotlib's stubs say a Sequence
+    ax.add_collection(LineCollection(segs, colors="black", linewidths=1.5))  # type: ignore[arg-type]
     ax.set_xlim(0, w)
     ax.set_ylim(0, h)
     ax.set_aspect("equal")
@@ -240,7 +244,7 @@ def plot_rewards(results: Path, runs: list[Run]) -> list[Path]:
     fig = Figure(figsize=(4.2 * ncols, 3.3 * (nrows + 1.3)), layout="constrained")
     gs = GridSpec(nrows + 1, ncols, figure=fig, height_ratios=[1] * nrows + [1.3])
     overlay = fig.add_subplot(gs[nrows, :])
-    axes = []
+    axes: list[Axes] = []
     for i, method in enumerate(methods):
         ax = fig.add_subplot(gs[i // ncols, i % ncols], sharey=axes[0] if axes else None)
         axes.append(ax)
@@ -409,19 +413,18 @@ def plot_state_value(results: Path, runs: list[Run]) -> list[Path]:
 
 
 def ray_distance(x: float, y: float, heading: float, walls: np.ndarray) -> float:
-    """Distance from (x, y) along ``heading`` to the nearest wall segment (inf when none)."""
-    walls = np.asarray(walls, dtype=float)
-    p = np.array([x, y])
-    d = np.array([np.cos(heading), np.sin(heading)])
-    a, b = walls[:, :2], walls[:, 2:]
-    e = b - a
-    denom = d[0] * e[:, 1] - d[1] * e[:, 0]
-    ok = np.abs(denom) > 1e-12
-    ap = a - p
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (ap[:, 0] * e[:, 1] - ap[:, 1] * e[:, 0]) / denom  # along the ray
-        u = (ap[:, 0] * d[1] - ap[:, 1] * d[0]) / denom  # along the segment
-    hit = ok & (t >= 0) & (u >= 0) & (u <= 1)
+    """Distance from (x, y) along ``heading`` to the nearest wall segment (inf when none): the
+    camera's ray test (:func:`dqnrobot.world.camera.ray_segment_hits`) for one ray."""
+    w = np.asarray(walls, dtype=float)
+    t, u = ray_segment_hits(
+        w[:, 0] - x,
+        w[:, 1] - y,
+        w[:, 2] - w[:, 0],
+        w[:, 3] - w[:, 1],
+        np.cos(heading),
+        np.sin(heading),
+    )
+    hit = (t >= 0) & (u >= 0) & (u <= 1)
     return float(t[hit].min()) if hit.any() else float("inf")
 
 
@@ -555,7 +558,7 @@ def _camera_image(run: Run | None, track: Any, x: float, y: float, heading: floa
     # The run's own camera (mount, geometry, center line), noise-free.
     cfg = {k: v for k, v in (run.config if run is not None else {}).items() if k != "camera_noise"}
     env = make_run_env(cfg, 1, track=track)
-    return env.unwrapped.camera.render(x, y, heading)
+    return cast("RobotEnv", env.unwrapped).camera.render(x, y, heading)
 
 
 def plot_q_values(results: Path, runs: list[Run]) -> list[Path]:

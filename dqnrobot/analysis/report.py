@@ -17,7 +17,8 @@ import pandas as pd
 from dqnrobot.analysis import stats
 from dqnrobot.analysis.beyond import drops_section, methods_section, starts_section
 from dqnrobot.analysis.claims import MEASURES, evaluate_claims, fmt, fmt_ci
-from dqnrobot.analysis.figures import ANALYSED_METHOD, FIGURE_NAMES, TEST_COURSE
+from dqnrobot.analysis.experiment2 import ANALYSED_METHOD, TEST_COURSE
+from dqnrobot.analysis.figures import FIGURE_NAMES
 from dqnrobot.analysis.results import (
     analysed_runs,
     atomic_write_text,

@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.store import atomic_write_text as _store_write_text
+from dqnrobot.experiment.files import atomic_write_text as _store_write_text
 from dqnrobot.layout import (
     EVAL_COLUMNS,
     EVAL_TRAJECTORY_COLUMNS,
@@ -171,11 +171,6 @@ def reversal_starts(track: str) -> tuple[int, ...]:
     from dqnrobot.world.track import load_track
 
     return starts_needing_reversal(load_track(track))
-
-
-def has_probe(runs: list[Run]) -> bool:
-    """True when every run in ``runs`` (at least one) wrote a probe.csv."""
-    return bool(runs) and all(r.file(PROBE_CSV).is_file() for r in runs)
 
 
 def load_probe(runs: list[Run]) -> pd.DataFrame:

@@ -39,9 +39,10 @@ from dqnrobot.analysis.claims import (  # noqa: E402
     fmt,
     fmt_ci,
     methods_needed,
-    test_scores,
+    scores_per_test,
 )
-from dqnrobot.analysis.figures import TEST_COURSE, reward_matrix  # noqa: E402
+from dqnrobot.analysis.experiment2 import TEST_COURSE  # noqa: E402
+from dqnrobot.analysis.figures import reward_matrix  # noqa: E402
 from dqnrobot.analysis.results import (  # noqa: E402
     atomic_write_text,
     load_eval,
@@ -82,7 +83,7 @@ def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, st
     runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
     if not runs:
         return {}
-    scores, measure = test_scores(runs, load_evals(runs))
+    scores, measure = scores_per_test(runs, load_evals(runs))
     out = {}
     for m in methods_of(runs):
         if (scores["method"] == m).any():
@@ -343,7 +344,7 @@ def plot_study(study: Study, study_out: Path) -> list[Path]:
         cell_dir = study_out / cell.name
         runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
         evals = load_evals(runs)
-        scores, measure = test_scores(runs, evals) if runs else (evals, "")
+        scores, measure = scores_per_test(runs, evals) if runs else (evals, "")
         for j, m in enumerate(methods):
             ax = axes[i][j]
             if m not in cell.methods:

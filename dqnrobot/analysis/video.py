@@ -9,7 +9,7 @@ actions as bars, the greedy one highlighted. The episode starts from test start 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -167,7 +167,8 @@ def write_video(
     total = 0.0
     frames = []
     for t, (png, cam, q, info) in enumerate(states):
-        course = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)  # the RGB array, as encoded
+        # the RGB array, as encoded (cast: imdecode gives None only for bytes it cannot read)
+        course = cast(np.ndarray, cv2.imdecode(png, cv2.IMREAD_UNCHANGED))
         if t > 0:
             total = sum(r["reward"] for r in ep.rows[:t])
         hit = " COLLISION" if info.get("collided") else ""
@@ -175,7 +176,8 @@ def write_video(
     h, w = frames[0].shape[:2]
     # Write next to the target and rename, so a half-written video never has the final name.
     tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (w, h))
+    # ignore: OpenCV's stubs list VideoWriter.fourcc only; cv2.VideoWriter_fourcc is the same
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (w, h))  # type: ignore[attr-defined]
     if not writer.isOpened():
         raise DqnRobotError(f"cannot write an MP4 to {out} (OpenCV VideoWriter, mp4v)")
     try:

@@ -72,7 +72,7 @@ def bench_env(steps: int = 3000) -> dict[str, float]:
 
 
 def _bench(steps: int) -> dict[str, float]:
-    env = RobotEnv("figure8", camera="body", max_episode_steps=1000, render_mode="rgb_array")
+    env = RobotEnv("figure8", camera="body", render_mode="rgb_array")
     out: dict[str, float] = {}
     out["env_steps_per_s"], wall, resets = _drive(env, steps, seed=0)
     out["env_steps_wall_per_s"] = wall

@@ -2,7 +2,7 @@
 this CPU, and how much memory a run with a full replay memory takes. About 5 minutes on any CPU
 kind (sized for an AVX2-only core, where a plain fp32 update takes ~90 ms), ``--quick`` under one.
 
-Every number is measured in this one run. The yardstick is :class:`BaselineUpdate`, a plain fp32
+Every number is measured in this one run. The yardstick is :class:`YardstickUpdate`, a plain fp32
 eager DQN update of the paper's network written here, independently of ``dqnrobot.agent``. Against
 it the bench times, on the same minibatches, ``DQNLearner.update`` with the plain engine
 (``precision = "fp32"``, the reference), with the default (``experiments/paper.toml``'s precision,
@@ -55,7 +55,7 @@ THREADS = 1
 FULL_MEMORY = 100_000
 
 
-class BaselineUpdate:
+class YardstickUpdate:
     """The yardstick: a plain fp32, eager, contiguous-NCHW DQN update of the paper's network
     (conv 32@8x8 -> ReLU -> 2x2 max-pool -> conv 32@8x8 -> ReLU -> 2x2 max-pool -> FC 256 -> 4),
     written without any of the project's code so that a change there cannot move the yardstick.
@@ -195,7 +195,7 @@ def update_flops(batch_size: int, target_forwards: float) -> float:
 
 
 #: fp32 lanes of one vector FMA, widest ISA first; the peak takes the widest the CPU has (as
-#: select.cpu_features gives it: an ISA cap lowers it as it lowers what the kernels may use).
+#: cpuinfo.cpu_features gives it: an ISA cap lowers it as it lowers what the kernels may use).
 FMA_LANES = (("AVX-512", 16), ("AVX2", 8), ("NEON", 4))
 #: FMA units per core the peak assumes: two (Intel cores since Haswell, AMD Zen, Arm Neoverse
 #: and Apple cores have two or more; some AVX-512 parts fuse theirs into one 512-bit unit).
@@ -300,7 +300,7 @@ def update_sides(config: Config) -> tuple[dict[str, str | None], dict[str, str],
     (``config.precision``, as a run builds it) unless it resolves to the plain engine, and the
     fast CPU engine the default is not ("bf16" or "fp32-fast"); bf16 only where its update by
     hand runs natively (AMX-BF16): elsewhere it is slow."""
-    from dqnrobot.agent.engine import select
+    from dqnrobot.agent.engine import cpuinfo, select
 
     res = select.resolve_precision(config.precision, "cpu")
     sides: dict[str, str | None] = {"baseline": None, "plain": "fp32"}
@@ -315,7 +315,7 @@ def update_sides(config: Config) -> tuple[dict[str, str | None], dict[str, str],
         if precision == "bf16":
             native, why = select.native_bf16_update()
             if not native:
-                features = select.cpu_features()
+                features = cpuinfo.cpu_features()
                 emulated = not any(features[n] for n in ("AMX-BF16", "AVX512-BF16", "ARM-BF16"))
                 skipped["bf16"] = why + (
                     ": bf16 would be emulated, several times slower than fp32" if emulated else ""
@@ -384,12 +384,13 @@ def _update_worker(conn: Any, precision: str | None, quick: bool) -> None:
         warm, _, per_round, memory, batches = _update_plan(config, quick)
         it = iter(batches)
         learner = None
+        update: Callable[[Any], object]  # the engine's step, or the yardstick's (returns a loss)
         if precision is not None:
             cfg = dataclasses.replace(config, precision=precision, device="cpu")
             learner = DQNLearner(cfg, seed=0)
             update = learner_step(learner, memory, warm, per_round)
         else:
-            update = BaselineUpdate(config, seed=0).update
+            update = YardstickUpdate(config, seed=0).update
         for _ in range(warm):
             update(next(it))
     except Exception as exc:  # reported, and this side left out: the others still run
@@ -777,11 +778,11 @@ def bench_train(json_path: Path | None = None, quick: bool = False) -> dict[str,
         ``*_wall_*`` keys are the wall-clock counterparts; ``targets`` holds this CPU's targets
         (:func:`targets`) and ``targets_met`` whether each was reached.
     """
-    from dqnrobot.agent.engine import select
+    from dqnrobot.agent.engine import cpuinfo
 
     config = dataclasses.replace(load_config(str(experiments_dir() / "paper.toml")), device="cpu")
     t0 = time.perf_counter()
-    features = select.cpu_features()
+    features = cpuinfo.cpu_features()
     mhz, mhz_source = cpu_mhz()
     peak, peak_note = fp32_peak(features, mhz)
     out: dict[str, Any] = {
@@ -789,7 +790,7 @@ def bench_train(json_path: Path | None = None, quick: bool = False) -> dict[str,
         "device": config.device,
         "threads": THREADS,
         "torch": torch.__version__,
-        "cpu": select.cpu_model(),
+        "cpu": cpuinfo.cpu_model(),
         "cpu_features": features,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "cpu_mhz": mhz,

@@ -25,7 +25,8 @@ import pandas as pd
 import torch
 
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import load_target_network_state
+from dqnrobot.experiment.files import atomic_write_text
 from dqnrobot.experiment.rollout import Episode, StepHook, greedy_episode
 from dqnrobot.layout import (
     EVAL_COLUMNS,
@@ -49,7 +50,7 @@ def load_target_network(path: Path) -> torch.nn.Module:
 
     net = QNetwork()
     try:
-        net.load_state_dict(store.load_target_network_state(path))
+        net.load_state_dict(load_target_network_state(path))
     except RuntimeError as e:
         raise DqnRobotError(f"{path}: the network does not fit QNetwork ({e})") from None
     return net.eval()
@@ -143,7 +144,7 @@ def _write_csv(df: pd.DataFrame, path: Path) -> Path:
     """Write ``df`` atomically; a published (compressed) twin of the old file goes, so that
     readers (:func:`dqnrobot.layout.stored`) find the new one."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    store.atomic_write_text(path, df.to_csv(index=False))
+    atomic_write_text(path, df.to_csv(index=False))
     compressed(path).unlink(missing_ok=True)
     return path
 

@@ -8,29 +8,26 @@ changed, so that the CLI prints one ``error:`` line and the results stay as they
 - :func:`check_finished` refuses a run with ``DONE`` whose network or ``evals.csv`` is missing or
   cut short (it would otherwise be skipped as finished);
 - :func:`check_resume` refuses a checkpoint of another run, and CSV files that no longer hold the
-  rows the checkpoint records, before any CSV is cut back;
-- :func:`config_digest` seals ``config.json`` so that a hand edit is found
-  (:func:`dqnrobot.experiment.store.read_config_record` checks it).
+  rows the checkpoint records (:func:`check_length`), before any CSV is cut back;
+- :func:`check_fresh` refuses to start afresh where a checkpoint has gone.
+
+A ``config.json`` edited by hand is refused where it is read
+(:func:`dqnrobot.experiment.record.read_config_record`).
 """
 
 from __future__ import annotations
 
 import errno
-import hashlib
-import json
 import os
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
 
 _FULL = (errno.ENOSPC, errno.EDQUOT)
-
-#: The key of config.json that holds :func:`config_digest` of the rest of the document.
-DIGEST_KEY = "digest"
 
 
 # --- a full disk ---------------------------------------------------------------------------------
@@ -83,25 +80,18 @@ def write_failed(path: Path, exc: BaseException) -> DqnRobotError | None:
     return DqnRobotError(f"cannot write {path} ({os_err.strerror or os_err})")
 
 
-# --- config.json's seal --------------------------------------------------------------------------
+def raise_write_failed(path: Path, exc: BaseException) -> NoReturn:
+    """Raise :func:`write_failed`'s one-line error (from None), or ``exc`` itself when it is no
+    I/O fault, as a write's ``except`` clause must.
 
-
-def config_digest(record: Mapping[str, Any]) -> str:
-    """sha256 of a config record without its digest key (sorted keys, as config.json is written)."""
-    body = {k: v for k, v in record.items() if k != DIGEST_KEY}
-    return hashlib.sha256(json.dumps(body, sort_keys=True).encode("utf-8")).hexdigest()
-
-
-def check_config_digest(path: Path, record: Mapping[str, Any]) -> None:
-    """Raise when config.json carries a digest that its content no longer matches (edited by
-    hand). A record without one (written before digests existed) passes."""
-    digest = record.get(DIGEST_KEY) if isinstance(record, Mapping) else None
-    if digest is not None and digest != config_digest(record):
-        raise DqnRobotError(
-            f"{path} was edited by hand (its content no longer matches the digest written with "
-            f"it), so it no longer says what the run was trained with; put the original back, "
-            f"or use --force to move the run aside and train afresh"
-        )
+    Args:
+        path: the file being written (its final name, not the temporary one).
+        exc: what the write raised.
+    """
+    error = write_failed(path, exc)
+    if error is None:
+        raise exc
+    raise error from None
 
 
 # --- damaged run folders -------------------------------------------------------------------------
@@ -124,6 +114,23 @@ def _csv_rows(path: Path, header: tuple[str, ...], data: bytes) -> int:
     if not data.endswith(b"\n"):
         raise _damaged(path, "ends in the middle of a row (truncated)")
     return len(lines) - 2
+
+
+def check_length(path: Path, length: int) -> None:
+    """Refuse a CSV log that is missing or shorter than the ``length`` bytes its checkpoint
+    recorded: rows the checkpoint relies on are gone, so the run cannot be resumed exactly.
+
+    Raises:
+        DqnRobotError: naming the file and both lengths.
+    """
+    path = Path(path)
+    size = path.stat().st_size if path.is_file() else -1
+    if size < length:
+        raise _damaged(
+            path,
+            f"is shorter ({max(size, 0)} bytes) than its checkpoint recorded ({length} "
+            f"bytes), so the run cannot be resumed exactly",
+        )
 
 
 def check_finished(rdir: Path, num_tests: int) -> None:
@@ -161,7 +168,7 @@ def check_resume(
     Args:
         rdir: the run folder.
         ckpt: its loaded checkpoint.
-        identity: :func:`run_identity` of the run being resumed.
+        identity: :func:`dqnrobot.experiment.record.run_identity` of the run being resumed.
         tests: the checkpoint's test counter.
 
     Raises:
@@ -182,14 +189,7 @@ def check_resume(
             f"(copied in from another run?)",
         )
     for name, length in ckpt["csv_sizes"].items():
-        path = rdir / name
-        size = path.stat().st_size if path.is_file() else -1
-        if size < length:
-            raise _damaged(
-                path,
-                f"is shorter ({max(size, 0)} bytes) than its checkpoint recorded ({length} "
-                f"bytes), so the run cannot be resumed exactly",
-            )
+        check_length(rdir / name, length)
     evals = rdir / layout.EVALS_CSV
     with open(evals, "rb") as f:
         head = f.read(ckpt["csv_sizes"][layout.EVALS_CSV])
@@ -210,68 +210,3 @@ def check_fresh(rdir: Path) -> None:
             Path(rdir) / layout.CHECKPOINT_PT,
             f"is missing although {evals.name} holds several tests (it was deleted?)",
         )
-
-
-def run_identity(method: str, seed: int, config: Mapping[str, Any]) -> dict[str, Any]:
-    """What a checkpoint records of the run that wrote it: method, seed and a digest of the
-    config."""
-    digest = hashlib.sha256(json.dumps(dict(config), sort_keys=True).encode("utf-8")).hexdigest()
-    return {"method": method, "seed": seed, "config": digest}
-
-
-# --- the kernels' build lock ---------------------------------------------------------------------
-
-
-class _FlockBaton:
-    """torch's ``FileBaton`` (the lock around a C++ extension's build) on ``flock``: torch's own
-    is a file that exists while someone builds, so a process killed in that second (SIGKILL at a
-    random moment) leaves it behind and every later run waits for it forever. An flock dies with
-    its process. The ``lock`` file is still made while held, for processes without this baton;
-    one found while holding the flock is a dead process's and is removed."""
-
-    def __init__(self, lock_file_path: str, *args: Any, **kwargs: Any) -> None:
-        self.lock_file_path = lock_file_path
-        self.fd: int | None = None
-
-    def _open(self) -> int:
-        return os.open(f"{self.lock_file_path}.flock", os.O_RDWR | os.O_CREAT, 0o644)
-
-    def try_acquire(self) -> bool:
-        import fcntl
-
-        fd = self._open()
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            return False
-        Path(self.lock_file_path).unlink(missing_ok=True)  # a killed builder's
-        os.close(os.open(self.lock_file_path, os.O_CREAT | os.O_WRONLY, 0o644))
-        self.fd = fd
-        return True
-
-    def wait(self) -> None:
-        import fcntl
-
-        fd = self._open()
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)  # until the builder is done, or dead
-        finally:
-            os.close(fd)
-
-    def release(self) -> None:
-        if self.fd is not None:
-            Path(self.lock_file_path).unlink(missing_ok=True)
-            os.close(self.fd)  # drops the flock
-            self.fd = None
-
-
-def guard_kernel_build() -> None:
-    """Make torch's extension builds (the fast path's kernels, built or checked on first use in
-    every process) safe against a process killed mid-build: see :class:`_FlockBaton`."""
-    try:
-        import torch.utils.cpp_extension as cpp_extension
-    except ImportError:  # pragma: no cover - torch always has it
-        return
-    if hasattr(cpp_extension, "FileBaton"):
-        cpp_extension.FileBaton = _FlockBaton

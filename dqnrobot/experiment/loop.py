@@ -14,20 +14,49 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 from dqnrobot import layout
+from dqnrobot.agent.engine.select import resolve_precision
+from dqnrobot.agent.learner import DQNLearner, resolve_device
+from dqnrobot.agent.replay import ReplayMemory
+from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
 from dqnrobot.config import Config
-from dqnrobot.experiment import faults, store
+from dqnrobot.env_state import restore, snapshot
+from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment import faults
+from dqnrobot.experiment.checkpoint import (
+    atomic_torch_save,
+    load_checkpoint,
+    save_checkpoint,
+    save_target_network,
+)
 from dqnrobot.experiment.envs import make_run_env
+from dqnrobot.experiment.files import (
+    CsvLog,
+    RunLock,
+    atomic_write_json,
+    atomic_write_text,
+    truncate_to,
+)
 from dqnrobot.experiment.precision import pin_precision
 from dqnrobot.experiment.probe import probe_score, run_probe
+from dqnrobot.experiment.record import (
+    config_mismatch,
+    config_record,
+    read_config_record,
+    run_identity,
+)
 from dqnrobot.experiment.rollout import greedy_episode
+from dqnrobot.world.reversal import starts_needing_reversal
+from dqnrobot.world.track import load_track
 
 #: Progress callback: receives a dict with ``seed, step, total_steps, test, num_tests,
 #: last_reward, steps_per_s`` (and ``event``: "start", "step", "test" or "done").
@@ -50,7 +79,7 @@ def _test_reset_seed(seed: int, test: int) -> int:
 
 
 def run_test(
-    env: Any, learner: Any, start_index: int, reset_seed: int
+    env: gym.Env, learner: DQNLearner, start_index: int, reset_seed: int
 ) -> tuple[float, int, bool, list[dict[str, Any]]]:
     """One greedy test run w.r.t. the TARGET network (SPEC §2), from test start ``start_index``,
     until a collision or the env's step cap.
@@ -72,11 +101,14 @@ def run_test(
     return ep.reward, ep.steps, ep.collided, ep.rows
 
 
-def engine_record(learner: Any, requested: str) -> dict[str, Any]:
+def engine_record(learner: DQNLearner, requested: str) -> dict[str, Any]:
     """config.json's ``"engine"``: what computed the networks, the precision asked for and the
-    one it ran at, and why that one."""
-    from dqnrobot.agent.engine.select import resolve_precision
+    one it ran at, and why that one.
 
+    Args:
+        learner: the run's learner (its engine and its config's pinned precision).
+        requested: the precision the command asked for (``"auto"`` or a precision's name).
+    """
     resolution = resolve_precision(requested, learner.device.type)
     return {
         **learner.engine.describe(),
@@ -86,6 +118,212 @@ def engine_record(learner: Any, requested: str) -> dict[str, Any]:
         if resolution.precision == learner.config.precision
         else "the precision this run began with",
     }
+
+
+# --- what a checkpoint holds -------------------------------------------------------------------
+
+
+class _Pieces(NamedTuple):
+    """The algorithm's pieces that carry state from one step to the next."""
+
+    learner: DQNLearner
+    memory: ReplayMemory
+    sharing: ProfitSharing | None
+    reuse: BestTargetReuse | None
+    env: gym.Env  #: the training env
+    rng: np.random.Generator  #: warm-up actions and epsilon-greedy
+    test_rng: np.random.Generator  #: which test start each test run uses
+
+
+def _seed_and_build(config: Config, seed: int) -> _Pieces:
+    """Seed Python, numpy and torch, then build the pieces (the bits depend on this order)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    test_rng = np.random.default_rng([seed, 1])
+    learner = DQNLearner(config, seed)
+    memory = ReplayMemory(config.replay_capacity, seed=seed)
+    sharing = (
+        ProfitSharing(config.ps_k, config.ps_alpha, config.ps_reward)
+        if config.profit_sharing
+        else None
+    )
+    reuse = BestTargetReuse(config.reuse_threshold) if config.best_target_reuse else None
+    env = make_run_env(config, config.train_max_steps)
+    return _Pieces(learner, memory, sharing, reuse, env, rng, test_rng)
+
+
+@dataclass
+class _Counters:
+    """Where a run stands, besides its pieces' own states."""
+
+    step: int = 0  #: environment steps taken, warm-up included
+    test: int = 0  #: test runs made
+    episode: int = 0  #: learning episodes ended
+    elapsed_before: float = 0.0  #: seconds trained by the processes before this one
+    last_reward: float | None = None  #: the last test run's reward
+    # The episode under way: its return and steps, its updates' summed loss and max Q.
+    ep_return: float = 0.0
+    ep_steps: int = 0
+    ep_loss: float = 0.0
+    ep_maxq: float = 0.0
+    ep_updates: int = 0
+
+    def end_episode(self) -> None:
+        """Count the episode that just ended and start the next one's sums from zero."""
+        self.episode += 1
+        self.ep_return, self.ep_steps, self.ep_loss, self.ep_maxq = 0.0, 0, 0.0, 0.0
+        self.ep_updates = 0
+
+
+def _checkpoint_state(
+    identity: dict[str, Any],
+    pieces: _Pieces,
+    run: _Counters,
+    obs: np.ndarray,
+    elapsed: float,
+    logs: dict[str, CsvLog],
+) -> dict[str, Any]:
+    """Everything a resume needs to go on as if never stopped (:func:`_restore_state` reads it).
+
+    Args:
+        identity: :func:`dqnrobot.experiment.record.run_identity` of the run.
+        pieces: the algorithm's pieces.
+        run: the counters.
+        obs: the training env's current observation.
+        elapsed: seconds trained so far, by this process and those before it.
+        logs: the CSV logs, whose lengths now the resume cuts them back to.
+    """
+    env_state = snapshot(pieces.env)
+    # Continue from the snapshot itself, as a resumed run does: the physics keeps contact caches
+    # that no snapshot holds, so without this round trip an uninterrupted run could resolve a
+    # later collision a hair differently.
+    restore(pieces.env, env_state)
+    return {
+        "run": identity,
+        "step": run.step,
+        "test": run.test,
+        "episode": run.episode,
+        "elapsed": elapsed,
+        "last_reward": run.last_reward,
+        "episode_acc": (run.ep_return, run.ep_steps, run.ep_loss, run.ep_maxq, run.ep_updates),
+        "obs": obs,
+        "learner": pieces.learner.state_dict(),
+        "memory": pieces.memory.state_dict(),
+        "sharing": pieces.sharing.state_dict() if pieces.sharing is not None else None,
+        "reuse": pieces.reuse.state_dict() if pieces.reuse is not None else None,
+        "env": env_state,
+        "rng": {
+            "python": random.getstate(),
+            "numpy_legacy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "numpy": pieces.rng.bit_generator.state,
+            "test": pieces.test_rng.bit_generator.state,
+        },
+        "csv_sizes": {name: log.size() for name, log in logs.items()},
+    }
+
+
+def _restore_state(ckpt: dict[str, Any], pieces: _Pieces) -> tuple[np.ndarray, _Counters]:
+    """Put the pieces and the random generators back as :func:`_checkpoint_state` found them.
+
+    Returns:
+        (the training env's observation, the counters).
+    """
+    pieces.learner.load_state_dict(ckpt["learner"])
+    pieces.memory.load_state_dict(ckpt["memory"])
+    if pieces.sharing is not None:
+        pieces.sharing.load_state_dict(ckpt["sharing"])
+    if pieces.reuse is not None:
+        pieces.reuse.load_state_dict(ckpt["reuse"])
+    restore(pieces.env, ckpt["env"])
+    random.setstate(ckpt["rng"]["python"])
+    np.random.set_state(ckpt["rng"]["numpy_legacy"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    pieces.rng.bit_generator.state = ckpt["rng"]["numpy"]
+    pieces.test_rng.bit_generator.state = ckpt["rng"]["test"]
+    run = _Counters(
+        ckpt["step"],
+        ckpt["test"],
+        ckpt["episode"],
+        ckpt["elapsed"],
+        ckpt["last_reward"],
+        *ckpt["episode_acc"],  # ep_return, ep_steps, ep_loss, ep_maxq, ep_updates
+    )
+    return ckpt["obs"], run
+
+
+def _log_columns(config: Config) -> dict[str, tuple[str, ...]]:
+    """The run's CSV logs: file name -> columns (probe.csv only where the config probes)."""
+    logs = {
+        layout.EVALS_CSV: layout.EVALS_COLUMNS,
+        layout.TRAIN_CSV: layout.TRAIN_COLUMNS,
+        layout.TRAJECTORIES_CSV: layout.TRAJECTORY_COLUMNS,
+    }
+    if config.probe_starts:
+        logs[layout.PROBE_CSV] = layout.PROBE_COLUMNS
+    return logs
+
+
+# --- the run -----------------------------------------------------------------------------------
+
+
+def _open_run_folder(
+    run_dir: Path,
+    config: Config,
+    seed: int,
+    method: str,
+    protocol: str | None,
+    learner: DQNLearner,
+    requested: str,
+    log_names: Iterable[str],
+) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """Make ``run_dir`` ready to train in: for a fresh run, no logs and a new config.json; for a
+    resumed one, its checkpoint, checked, and the logs cut back to the lengths it records.
+
+    Args:
+        run_dir: the run folder; created when missing.
+        config: the run's config, its precision pinned.
+        seed: the run's seed.
+        method: the method name written to config.json.
+        protocol: the protocol overlay's name written to config.json.
+        learner: the run's learner (config.json's ``"engine"``, see :func:`engine_record`).
+        requested: the precision the command asked for.
+        log_names: the file names of the run's CSV logs.
+
+    Returns:
+        (the loaded checkpoint, or None for a fresh run; the run's identity, which each checkpoint
+        records).
+
+    Raises:
+        DqnRobotError: the checkpoint is corrupt, or another run's, or a log lost rows it
+            records, or a checkpoint was deleted from a run that had one.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = run_dir / layout.CHECKPOINT_PT
+    ckpt = load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
+    # The config the run was made with: its config.json, which config_mismatch has matched with
+    # this one (a key added since the run began is absent there, at its default here).
+    made_with = read_config_record(run_dir) if ckpt is not None else None
+    identity = run_identity(method, seed, (made_with or {}).get("config", config.to_dict()))
+    if ckpt is None:
+        faults.check_fresh(run_dir)  # a deleted checkpoint is no reason to start afresh
+        # No checkpoint: whatever rows a killed first attempt left are thrown away.
+        for name in log_names:
+            (run_dir / name).unlink(missing_ok=True)
+        engine = engine_record(learner, requested)
+        atomic_write_json(
+            run_dir / layout.CONFIG_JSON,
+            config_record(config.to_dict(), method, seed, protocol, engine),
+        )
+    else:
+        # This run's checkpoint, CSVs that hold its rows: checked before anything is cut.
+        faults.check_resume(run_dir, ckpt, identity, ckpt["test"])
+        # Rows written after the checkpoint are cut off; the loop writes them again, the same.
+        for name, length in ckpt["csv_sizes"].items():
+            truncate_to(run_dir / name, length)
+    return ckpt, identity
 
 
 def train_seed(
@@ -114,111 +352,43 @@ def train_seed(
         DqnRobotError: another process trains this folder (its pid is named), the folder holds an
             unfinished run of another config, or its checkpoint is corrupt.
     """
-    from dqnrobot.agent.learner import DQNLearner, resolve_device
-    from dqnrobot.agent.replay import ReplayMemory
-    from dqnrobot.agent.variants import BestTargetReuse, ProfitSharing
-    from dqnrobot.env_state import restore, snapshot
-    from dqnrobot.errors import DqnRobotError
-    from dqnrobot.world.reversal import starts_needing_reversal
-    from dqnrobot.world.track import load_track
-
-    faults.guard_kernel_build()  # a kill during the kernels' build check must not hang reruns
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
-    lock = store.RunLock(run_dir)
-    lock.acquire()
-    try:
+    with RunLock(run_dir):
         requested = config.precision
         # "auto": the precision this run began with, or this machine's choice for a new run
         config = pin_precision(config, run_dir, resolve_device(config.device).type)
-        why = store.config_mismatch(run_dir, config.to_dict(), seed)
+        why = config_mismatch(run_dir, config.to_dict(), seed)
         if why:
             raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
         if layout.is_done(run_dir):
             return run_dir
         # --- seeding and the pieces of the algorithm (built before any file is touched) ----------
-        random.seed(seed)
-        np.random.seed(seed)
-        torch.manual_seed(seed)
-        rng = np.random.default_rng(seed)  # warm-up actions and epsilon-greedy
-        test_rng = np.random.default_rng([seed, 1])  # which test start each test run uses
-        learner = DQNLearner(config, seed)
-        memory = ReplayMemory(config.replay_capacity, seed=seed)
-        sharing = (
-            ProfitSharing(config.ps_k, config.ps_alpha, config.ps_reward)
-            if config.profit_sharing
-            else None
-        )
-        reuse = BestTargetReuse(config.reuse_threshold) if config.best_target_reuse else None
-        env = make_run_env(config, config.train_max_steps)
+        pieces = _seed_and_build(config, seed)
+        learner, memory, sharing, reuse, env, rng, test_rng = pieces
         track = load_track(config.track)
         n_test_starts = len(track.test_starts)  # 3 positions x 8 directions
         # method-g judges reuse on the probe's mean over the starts that can be survived forward
         needing_reversal = starts_needing_reversal(track) if config.reuse_measure == "probe" else ()
-        logs = [layout.EVALS_CSV, layout.TRAIN_CSV, layout.TRAJECTORIES_CSV]
-        if config.probe_starts:
-            logs.append(layout.PROBE_CSV)
+        log_columns = _log_columns(config)
 
         # --- the run folder: fresh, or cut back to the last checkpoint ---------------------------
-        run_dir.mkdir(parents=True, exist_ok=True)
-        ckpt_path = run_dir / layout.CHECKPOINT_PT
-        ckpt = store.load_checkpoint(ckpt_path) if ckpt_path.is_file() else None
-        # The config the run was made with: its config.json, which config_mismatch has matched
-        # with this one (a key added since the run began is absent there, at its default here).
-        record = store.read_config_record(run_dir) if ckpt is not None else None
-        identity = faults.run_identity(method, seed, (record or {}).get("config", config.to_dict()))
-        if ckpt is None:
-            faults.check_fresh(run_dir)  # a deleted checkpoint is no reason to start afresh
-            # No checkpoint: whatever rows a killed first attempt left are thrown away.
-            for name in logs:
-                (run_dir / name).unlink(missing_ok=True)
-            store.atomic_write_json(
-                run_dir / layout.CONFIG_JSON,
-                store.config_record(
-                    config.to_dict(), method, seed, protocol, engine_record(learner, requested)
-                ),
-            )
-        else:
-            # This run's checkpoint, CSVs that hold its rows: checked before anything is cut.
-            faults.check_resume(run_dir, ckpt, identity, ckpt["test"])
-            # Rows written after the checkpoint are cut off; the loop writes them again, the same.
-            for name, length in ckpt["csv_sizes"].items():
-                store.truncate_to(run_dir / name, length)
-
-        evals = store.CsvLog(run_dir / layout.EVALS_CSV, layout.EVALS_COLUMNS)
-        train_log = store.CsvLog(run_dir / layout.TRAIN_CSV, layout.TRAIN_COLUMNS)
-        traj_log = store.CsvLog(run_dir / layout.TRAJECTORIES_CSV, layout.TRAJECTORY_COLUMNS)
-        probe_log = (
-            store.CsvLog(run_dir / layout.PROBE_CSV, layout.PROBE_COLUMNS)
-            if config.probe_starts
-            else None
+        ckpt, identity = _open_run_folder(
+            run_dir, config, seed, method, protocol, learner, requested, log_columns
         )
-
-        total_steps = config.total_steps
-        step, test, episode, elapsed_before, last_reward = 0, 0, 0, 0.0, None
-        ep_return, ep_steps, ep_loss, ep_maxq, ep_updates = 0.0, 0, 0.0, 0.0, 0
+        ckpt_path = run_dir / layout.CHECKPOINT_PT
+        logs = {name: CsvLog(run_dir / name, columns) for name, columns in log_columns.items()}
         if ckpt is None:
             obs, _ = env.reset(seed=seed, options={"start": "train"})
+            run = _Counters()
         else:
-            learner.load_state_dict(ckpt["learner"])
-            memory.load_state_dict(ckpt["memory"])
-            if sharing is not None:
-                sharing.load_state_dict(ckpt["sharing"])
-            if reuse is not None:
-                reuse.load_state_dict(ckpt["reuse"])
-            restore(env, ckpt["env"])
-            random.setstate(ckpt["rng"]["python"])
-            np.random.set_state(ckpt["rng"]["numpy_legacy"])
-            torch.set_rng_state(ckpt["rng"]["torch"])
-            rng.bit_generator.state = ckpt["rng"]["numpy"]
-            test_rng.bit_generator.state = ckpt["rng"]["test"]
-            obs = ckpt["obs"]
-            step, test, episode = ckpt["step"], ckpt["test"], ckpt["episode"]
-            elapsed_before, last_reward = ckpt["elapsed"], ckpt["last_reward"]
-            (ep_return, ep_steps, ep_loss, ep_maxq, ep_updates) = ckpt["episode_acc"]
+            obs, run = _restore_state(ckpt, pieces)
 
         t0 = time.monotonic()
-        step_at_t0 = step
+        step_at_t0 = run.step
+
+        def elapsed() -> float:
+            return run.elapsed_before + time.monotonic() - t0
 
         def report(event: str) -> None:
             if progress is None:
@@ -228,26 +398,26 @@ def train_seed(
                 {
                     "event": event,
                     "seed": seed,
-                    "step": step,
-                    "total_steps": total_steps,
-                    "test": test,
+                    "step": run.step,
+                    "total_steps": config.total_steps,
+                    "test": run.test,
                     "num_tests": config.num_tests,
-                    "last_reward": last_reward,
-                    "steps_per_s": (step - step_at_t0) / dt if dt > 0 else 0.0,
+                    "last_reward": run.last_reward,
+                    "steps_per_s": (run.step - step_at_t0) / dt if dt > 0 else 0.0,
                 }
             )
 
         report("start")
         # --- the algorithm -----------------------------------------------------------------------
-        while step < total_steps:
-            if step < config.warmup_steps:
+        while run.step < config.total_steps:
+            if run.step < config.warmup_steps:
                 action = int(rng.integers(4))  # warm-up: only collect experience, uniformly
             else:
                 action = learner.act(obs, config.epsilon, rng)
             next_obs, reward, terminated, truncated, info = env.step(action)
-            step += 1
-            ep_return += float(reward)
-            ep_steps += 1
+            run.step += 1
+            run.ep_return += float(reward)
+            run.ep_steps += 1
 
             stored_next, stored_terminal = next_obs, bool(terminated)
             if terminated and not config.collision_terminal:
@@ -268,34 +438,31 @@ def train_seed(
 
             # Profit Sharing may still hold the last few transitions back, so the memory can be
             # a little short of a minibatch right after a warm-up as small as the batch.
-            if step > config.warmup_steps and len(memory) >= config.batch_size:
+            if run.step > config.warmup_steps and len(memory) >= config.batch_size:
                 loss, max_q = learner.update(memory.sample(config.batch_size), memory)
-                ep_loss += float(loss)
-                ep_maxq += float(max_q)
-                ep_updates += 1
-            if step % config.target_update_interval == 0:
+                run.ep_loss += float(loss)
+                run.ep_maxq += float(max_q)
+                run.ep_updates += 1
+            if run.step % config.target_update_interval == 0:
                 learner.sync_target()
 
             obs = next_obs
             if terminated or truncated:
-                train_log.append(
+                logs[layout.TRAIN_CSV].append(
                     [
                         {
-                            "episode": episode,
-                            "step": step,
-                            "steps": ep_steps,
-                            "return": ep_return,
+                            "episode": run.episode,
+                            "step": run.step,
+                            "steps": run.ep_steps,
+                            "return": run.ep_return,
                             "collisions": int(bool(info["collided"])),
-                            "mean_loss": mean_or_nan(ep_loss, ep_updates),
-                            "mean_max_q": mean_or_nan(ep_maxq, ep_updates),
-                            "wall_time": round(
-                                elapsed_before + time.monotonic() - t0, layout.WALL_TIME_DECIMALS
-                            ),
+                            "mean_loss": mean_or_nan(run.ep_loss, run.ep_updates),
+                            "mean_max_q": mean_or_nan(run.ep_maxq, run.ep_updates),
+                            "wall_time": round(elapsed(), layout.WALL_TIME_DECIMALS),
                         }
                     ]
                 )
-                episode += 1
-                ep_return, ep_steps, ep_loss, ep_maxq, ep_updates = 0.0, 0, 0.0, 0.0, 0
+                run.end_episode()
                 # After a collision the robot backs up to the center line and faces a random way
                 # (§6.1.1); an episode cut at the step cap restarts at the training start.
                 if not terminated:
@@ -303,106 +470,73 @@ def train_seed(
                 elif config.collision_terminal:
                     obs, _ = env.reset(options={"start": "recover"})
 
-            learning_steps = step - config.warmup_steps
+            learning_steps = run.step - config.warmup_steps
             if learning_steps > 0 and learning_steps % config.test_interval == 0:
-                test += 1
+                run.test += 1
                 start_index = int(test_rng.integers(n_test_starts))
                 # A fresh test env each time (a few ms): a test then depends on nothing but
                 # (seed, test number, target network), in a resumed run as in an uninterrupted one.
                 test_env = make_run_env(config, config.test_max_steps)
                 reward_sum, t_steps, collided, rows = run_test(
-                    test_env, learner, start_index, _test_reset_seed(seed, test)
+                    test_env, learner, start_index, _test_reset_seed(seed, run.test)
                 )
                 test_env.close()
                 probe = []
-                if probe_log is not None:
+                if layout.PROBE_CSV in logs:
                     # Beyond the paper: the same target network from every test start.
-                    probe = run_probe(config, learner, seed, test, n_test_starts)
-                    probe_log.append([{"test": test, "step": step, **r} for r in probe])
+                    probe = run_probe(config, learner, seed, run.test, n_test_starts)
+                    logs[layout.PROBE_CSV].append(
+                        [{"test": run.test, "step": run.step, **r} for r in probe]
+                    )
                 judged = (
                     probe_score(probe, needing_reversal)
                     if config.reuse_measure == "probe"
                     else reward_sum
                 )
                 fired = bool(reuse.observe(judged, learner.target)) if reuse else False
-                last_reward = reward_sum
-                traj_log.append([{"test": test, "start_index": start_index, **r} for r in rows])
-                evals.append(
+                run.last_reward = reward_sum
+                logs[layout.TRAJECTORIES_CSV].append(
+                    [{"test": run.test, "start_index": start_index, **r} for r in rows]
+                )
+                logs[layout.EVALS_CSV].append(
                     [
                         {
-                            "test": test,
-                            "step": step,
+                            "test": run.test,
+                            "step": run.step,
                             "reward": reward_sum,
                             "steps": t_steps,
                             "collided": collided,
                             "reuse_fired": fired,
                             "start_index": start_index,
-                            "wall_time": elapsed_before + time.monotonic() - t0,
+                            "wall_time": elapsed(),
                         }
                     ]
                 )
-                if sharing is not None and 0 < config.ps_until_test <= test:
+                if sharing is not None and 0 < config.ps_until_test <= run.test:
                     # method-f: Profit Sharing only in the early stage. Switched off, its next push
                     # releases what it still holds, rewards unchanged, and then passes through.
                     sharing.enabled = False
-                env_state = snapshot(env)
-                # Continue from the snapshot itself, as a resumed run does: the physics keeps
-                # contact caches that no snapshot holds, so without this round trip an
-                # uninterrupted run could resolve a later collision a hair differently.
-                restore(env, env_state)
-                store.save_checkpoint(
-                    ckpt_path,
-                    {
-                        "run": identity,
-                        "step": step,
-                        "test": test,
-                        "episode": episode,
-                        "elapsed": elapsed_before + time.monotonic() - t0,
-                        "last_reward": last_reward,
-                        "episode_acc": (ep_return, ep_steps, ep_loss, ep_maxq, ep_updates),
-                        "obs": obs,
-                        "learner": learner.state_dict(),
-                        "memory": memory.state_dict(),
-                        "sharing": sharing.state_dict() if sharing is not None else None,
-                        "reuse": reuse.state_dict() if reuse is not None else None,
-                        "env": env_state,
-                        "rng": {
-                            "python": random.getstate(),
-                            "numpy_legacy": np.random.get_state(),
-                            "torch": torch.get_rng_state(),
-                            "numpy": rng.bit_generator.state,
-                            "test": test_rng.bit_generator.state,
-                        },
-                        "csv_sizes": {
-                            layout.EVALS_CSV: evals.size(),
-                            layout.TRAIN_CSV: train_log.size(),
-                            layout.TRAJECTORIES_CSV: traj_log.size(),
-                            **({layout.PROBE_CSV: probe_log.size()} if probe_log else {}),
-                        },
-                    },
+                save_checkpoint(
+                    ckpt_path, _checkpoint_state(identity, pieces, run, obs, elapsed(), logs)
                 )
                 report("test")
-            elif step % PROGRESS_EVERY == 0:
+            elif run.step % PROGRESS_EVERY == 0:
                 report("step")
 
-        for log in (evals, train_log, traj_log, probe_log):
-            if log is not None:
-                log.close()
+        for log in logs.values():
+            log.close()
         env.close()
-        best = reuse.best_state if reuse is not None else None
         # Every network in float32, for this machine (model.pt is never published) ...
-        store.atomic_torch_save(
+        atomic_torch_save(
             run_dir / layout.MODEL_PT,
             {
                 "online": learner.online.state_dict(),
                 "target": learner.target.state_dict(),
-                "best_target": best,
+                "best_target": reuse.best_state if reuse is not None else None,
             },
         )
         # ... and the run's result, the final target network, in its published form.
-        store.save_target_network(run_dir / layout.TARGET_PT, learner.target.state_dict())
-        store.atomic_write_text(run_dir / layout.DONE, f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        save_target_network(run_dir / layout.TARGET_PT, learner.target.state_dict())
+        atomic_write_text(run_dir / layout.DONE, f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
         report("done")
         return run_dir
-    finally:
-        lock.release()

@@ -12,12 +12,12 @@ import dataclasses
 from pathlib import Path
 
 from dqnrobot.config import Config
-from dqnrobot.experiment import store
+from dqnrobot.experiment.record import read_config_record
 
 
 def recorded_precision(run_dir: Path) -> str | None:
     """The precision the run in ``run_dir`` was made with (its config.json), or None."""
-    record = store.read_config_record(run_dir)
+    record = read_config_record(run_dir)
     if record is None:
         return None
     precision = record.get("config", {}).get("precision")

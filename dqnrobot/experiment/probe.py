@@ -24,7 +24,9 @@ def _probe_reset_seed(seed: int, test: int, start_index: int) -> int:
     return ((seed * 1_000_003 + test) * 101 + start_index + 7) % 2**31
 
 
-def run_probe(config: Config, learner: Any, seed: int, test: int, n_starts: int) -> list[dict]:
+def run_probe(
+    config: Config, learner: Any, seed: int, test: int, n_starts: int
+) -> list[dict[str, Any]]:
     """Greedy runs of ``learner``'s target network from every test start of the config's course.
 
     The episodes run side by side, one env per start, so that each step asks the network once
@@ -82,7 +84,7 @@ def run_probe(config: Config, learner: Any, seed: int, test: int, n_starts: int)
     ]
 
 
-def probe_score(rows: list[dict], needing_reversal: tuple[int, ...]) -> float:
+def probe_score(rows: list[dict[str, Any]], needing_reversal: tuple[int, ...]) -> float:
     """The probe's summary of one test: the mean reward over the starts that can be survived
     without reversing (all starts when none can)."""
     kept = [r["reward"] for r in rows if r["start_index"] not in needing_reversal]

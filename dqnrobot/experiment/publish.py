@@ -26,7 +26,8 @@ from pathlib import Path
 
 from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
+from dqnrobot.experiment.checkpoint import save_target_network
+from dqnrobot.experiment.files import atomic_write_bytes
 
 #: The per-step logs of a run that are published compressed (the small ones stay plain).
 COMPRESSED_LOGS = (layout.TRAIN_CSV, layout.TRAJECTORIES_CSV, layout.PROBE_CSV)
@@ -62,7 +63,7 @@ def compress_file(path: Path) -> Path:
     if lzma.decompress(packed) != data:  # pragma: no cover - lzma itself is checked upstream
         raise DqnRobotError(f"compressing {path} did not give the file back; it is left as is")
     twin = layout.compressed(path)
-    store.atomic_write_bytes(twin, packed)
+    atomic_write_bytes(twin, packed)
     path.unlink()
     return twin
 
@@ -76,7 +77,7 @@ def _target_from_model(rdir: Path) -> None:
         state = torch.load(old, map_location="cpu", weights_only=True)["target"]
     except Exception as e:  # a truncated or foreign file: one line naming it
         raise DqnRobotError(f"cannot read the target network of {old}: {e}") from None
-    store.save_target_network(rdir / layout.TARGET_PT, state)
+    save_target_network(rdir / layout.TARGET_PT, state)
 
 
 def publish_run(rdir: Path) -> list[Path]:
@@ -107,6 +108,8 @@ def publish_run(rdir: Path) -> list[Path]:
 def _seed_folders(results: Path) -> tuple[list[Path], list[Path]]:
     """The run folders under ``results`` and, apart, the seed folders that are symbolic links
     (not walked into: a linked run is published where it lives)."""
+    runs: list[Path]
+    links: list[Path]
     runs, links = [], []
     found = [results] + [Path(root) / d for root, dirs, _ in os.walk(results) for d in dirs]
     for path in found:  # os.walk's default: links to folders are listed, not followed

@@ -17,9 +17,11 @@ from pathlib import Path
 from dqnrobot import layout
 from dqnrobot.config import Config, load_config, method_name
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import backends, faults, store
+from dqnrobot.experiment import backends, faults
 from dqnrobot.experiment.backends.base import Job, say
+from dqnrobot.experiment.files import RunLock, check_unlocked, move_aside
 from dqnrobot.experiment.precision import pin_precision
+from dqnrobot.experiment.record import config_mismatch
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,7 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[Job], 
     label = f"{plan.cell}/{name}" if plan.cell else name
     for seed in seeds:
         rdir = layout.run_dir(plan.out, name, seed)
-        store.check_unlocked(rdir)
+        check_unlocked(rdir)
         config = plan.config
         if rdir.exists() and force:
             aside.append(rdir)
@@ -57,7 +59,7 @@ def _prepare(plan: Plan, seeds: Sequence[int], force: bool) -> tuple[list[Job], 
             # folder must not stand in for the paper's protocol. "auto" is the precision a run
             # already began with (the worker pins it again, and decides a new run's).
             pinned = pin_precision(config, rdir)
-            why = store.config_mismatch(rdir, pinned.to_dict(), seed)
+            why = config_mismatch(rdir, pinned.to_dict(), seed)
             if why:
                 raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
             if layout.is_done(rdir):
@@ -155,8 +157,8 @@ def run_plans(
     # leaves every method with the same seeds finished, a comparison rather than one method.
     todo.sort(key=lambda job: job.seed)
     for rdir in aside:
-        with store.RunLock(rdir):
-            say(f"moved {rdir} aside to {store.move_aside(rdir)}")
+        with RunLock(rdir):
+            say(f"moved {rdir} aside to {move_aside(rdir)}")
     if not todo:
         return []
     failed = backends.run_jobs(backend, todo, protocol, jobs, address, progress)

@@ -226,7 +226,7 @@ def run_study(
     Returns:
         The study's results directory (it also holds a copy of the study file, ``study.toml``).
     """
-    from dqnrobot.experiment import store
+    from dqnrobot.experiment.files import atomic_write_text
     from dqnrobot.experiment.runner import Plan, run_plans
 
     out = Path(out) if out is not None else STUDIES_OUT / study.name
@@ -249,7 +249,7 @@ def run_study(
     text = study.path.read_text(encoding="utf-8")
     if not copy.is_file():
         out.mkdir(parents=True, exist_ok=True)
-        store.atomic_write_text(copy, text)
+        atomic_write_text(copy, text)
     if seeds is not None:
         outside = sorted(set(seeds) - set(study.seeds))
         if outside:
@@ -260,5 +260,5 @@ def run_study(
     chosen_seeds = [s for s in study.seeds if seeds is None or s in seeds]
     run_plans(plans, chosen_seeds, jobs, study.protocol, force, backend, address, progress)
     # The file the finished grid ran with (a run's config.json has its exact keys).
-    store.atomic_write_text(copy, text)
+    atomic_write_text(copy, text)
     return out

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -103,14 +104,6 @@ class MountGeometry:
         return (IMAGE_WIDTH / 2) / math.tan(math.radians(self.hfov_deg) / 2)
 
     @property
-    def vfov_deg(self) -> float:
-        """Vertical field of view (degrees), from the top edge to the bottom edge."""
-        f = self.focal_px
-        return math.degrees(
-            math.atan(self.horizon_row / f) + math.atan((IMAGE_HEIGHT - self.horizon_row) / f)
-        )
-
-    @property
     def tilt_deg(self) -> float:
         """The downward tilt of an equivalent centred camera: the image centre's angle below
         the horizontal (degrees)."""
@@ -165,7 +158,41 @@ def mount_geometry(mount: str, **changes: float) -> MountGeometry:
         raise DqnRobotError(
             f"unknown camera mount {mount!r}: choose one of {', '.join(MOUNTS)}"
         ) from None
-    return dataclasses.replace(geometry, **{k: float(v) for k, v in changes.items()})
+    # cast: mypy checks **kwargs against every field, the str `mount` included
+    return dataclasses.replace(
+        geometry, **cast(dict[str, Any], {k: float(v) for k, v in changes.items()})
+    )
+
+
+def ray_segment_hits(
+    qx: np.ndarray,
+    qy: np.ndarray,
+    ex: np.ndarray,
+    ey: np.ndarray,
+    dx: np.ndarray | float,
+    dy: np.ndarray | float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where rays ``o + t d`` cross the lines of segments ``p + w e``: ``(t, w)``, broadcast.
+
+    ``t = (q x e) / (d x e)`` along the ray (in units of ``|d|``), ``w = (q x d) / (d x e)``
+    along the segment (0 at its start, 1 at its end), with ``q = p - o``. For a segment parallel
+    to the ray they are inf or nan, which fail every comparison, so a hit test such as
+    ``(w >= 0) & (w <= 1) & (t >= 0)`` drops it.
+
+    Args:
+        qx: segment start minus ray origin, x.
+        qy: the same, y.
+        ex: segment end minus segment start, x.
+        ey: the same, y.
+        dx: ray direction, x.
+        dy: ray direction, y.
+    """
+    q_cross_e = qx * ey - qy * ex
+    denom = dx * ey - dy * ex
+    q_cross_d = qx * dy - qy * dx
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / denom
+        return q_cross_e * inv, q_cross_d * inv
 
 
 def gray_level(rgb: tuple[int, int, int]) -> int:
@@ -344,17 +371,7 @@ class Camera:
         # Column directions: the heading turned clockwise by each column's angle.
         dx = (c * self._cos_t + s * self._sin_t)[:, None]
         dy = (s * self._cos_t - c * self._sin_t)[:, None]
-        qx = px - ox
-        qy = py - oy
-        # Ray o + t d meets segment p + w e where t = (q x e) / (d x e), w = (q x d) / (d x e).
-        q_cross_e = qx * ey - qy * ex  # (N,): the same for every column
-        denom = dx * ey - dy * ex
-        q_cross_d = qx * dy - qy * dx
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / denom
-            t = q_cross_e * inv
-            w = q_cross_d * inv
-        # Parallel segments give inf/nan, which fail these comparisons and drop out.
+        t, w = ray_segment_hits(px - ox, py - oy, ex, ey, dx, dy)  # (50 columns, N)
         hit = (w >= 0.0) & (w <= 1.0) & (t > -self._back[:, None])
         t = np.min(t, axis=1, where=hit, initial=_FAR)
         return np.maximum(t, _NEAR) * self._cos_t

@@ -275,7 +275,7 @@ def _wall_segments(road: Polygon) -> np.ndarray:
     return np.vstack(segs)
 
 
-def _floor(centerline: LineString, arena: tuple[float, float], line_width: float) -> np.ndarray:
+def _floor(centerline: LineString, arena: tuple[float, ...], line_width: float) -> np.ndarray:
     res = FLOOR_RESOLUTION
     w, h = math.ceil(arena[0] / res - 1e-9), math.ceil(arena[1] / res - 1e-9)
     img = np.empty((h, w, 3), dtype=np.uint8)

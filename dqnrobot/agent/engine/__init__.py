@@ -1,12 +1,13 @@
 """How the learner's networks are computed: the one door between the algorithm (agent/learner.py,
 plain PyTorch maths) and the speed.
 
-An engine holds the online network's optimiser and answers four questions::
+An engine (``Engine``, the protocol below) holds the online network's optimiser and answers::
 
     q_values(net, states)             Q(s, .) float32 (B, A) of the online or the target network
     target_values(next_obs, ids, mem) Q-hat(s', .) of a minibatch's next states
     step(obs, loss_fn)                one RMSProp step on loss_fn(Q(obs, .)) -> (loss, Q(obs, .))
     optimizer_state() / load_optimizer_state(state)
+    describe()                        what runs, for config.json's "engine"
 
 ``choose`` picks one, once, from the config and the machine (``precision = "auto"`` resolved
 by engine/select.py from what the CPU computes natively):
@@ -14,9 +15,9 @@ by engine/select.py from what the CPU computes natively):
 - ``PlainEngine`` (``precision = "fp32"``, and any GPU): the module's forward, autograd and
   ``torch.optim.RMSprop``, nothing else: the reference.
 - ``CpuEngine`` in bf16 (``precision = "bf16"`` on a CPU, engine/cpu.py; what "auto" gives where
-  the CPU has AMX-BF16): bf16, channels-last, flat parameters, C++/AMX kernels that check
-  themselves against the operators (engine/kernels.py), the update by hand, kept target values.
-  The same numbers every run, fast.
+  the CPU has AMX-BF16): bf16, channels-last, flat parameters, C++/AMX kernels (engine/kernels.py)
+  that check themselves against the PyTorch operators (engine/checks.py), the update by hand,
+  kept target values. The same numbers every run, fast.
 - ``CpuEngine`` in fp32 (``precision = "fp32-fast"``; what "auto" gives on every other CPU):
   the same layout, fused pool + ReLU, flat RMSProp and kept target values in fp32, autograd.
 """
@@ -24,7 +25,7 @@ by engine/select.py from what the CPU computes natively):
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -32,7 +33,43 @@ from torch import nn
 
 from dqnrobot.agent.engine.select import PRECISIONS, resolve_precision
 
-__all__ = ["PRECISIONS", "PlainEngine", "choose", "resolve_precision"]
+__all__ = ["PRECISIONS", "Engine", "PlainEngine", "choose", "resolve_precision"]
+
+
+@runtime_checkable
+class Engine(Protocol):
+    """What the learner (agent/learner.py) and the loop (experiment/loop.py, config.json's
+    ``"engine"``) ask of an engine; ``PlainEngine`` and ``CpuEngine`` both answer it."""
+
+    def q_values(self, net: nn.Module, states: torch.Tensor) -> torch.Tensor:
+        """Q(s, .) float32 ``(B, A)`` of ``net`` (the online or the target network), no grad."""
+        ...
+
+    def target_values(
+        self, next_obs: torch.Tensor, ids: np.ndarray | None = None, memory: Any = None
+    ) -> torch.Tensor:
+        """Q-hat(s', .) float32 ``(B, A)`` of a minibatch's next states; ``ids`` (the batch's
+        ``transition_ids``) and ``memory`` (the replay memory it came from) let an engine serve
+        values it has kept."""
+        ...
+
+    def step(
+        self, obs: torch.Tensor, loss_fn: Callable[[torch.Tensor], torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One RMSProp step on ``loss_fn(Q(obs, .))``; returns that loss and Q(obs, .)."""
+        ...
+
+    def optimizer_state(self) -> dict[str, Any]:
+        """The optimiser's ``state_dict()``, for a checkpoint."""
+        ...
+
+    def load_optimizer_state(self, state: dict[str, Any]) -> None:
+        """Restore what ``optimizer_state`` gave."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """What runs here (name, how the update is computed, kernels, target cache)."""
+        ...
 
 
 class PlainEngine:
@@ -90,7 +127,7 @@ def choose(
     online: nn.Module,
     target: nn.Module,
     device: torch.device,
-) -> Any:
+) -> Engine:
     """The engine for ``config.precision`` on ``device`` ("auto" resolved here first): the
     ``CpuEngine`` in bf16 or fp32 for "bf16" / "fp32-fast" on a CPU, ``PlainEngine`` otherwise
     ("fp32" anywhere; on a GPU every precision runs as plain fp32, which is fast there)."""

@@ -15,7 +15,7 @@ What it does differently from the plain engine, each changing no number:
   float32 Q-values, as bf16 autocast would compute QNetwork.
 - **Flat parameters.** The online network's parameters and gradients are views of one flat
   tensor each (``FlatParameters``): the RMSProp step is elementwise, so one step over the flat
-  tensor is the same arithmetic, in one C++ pass (``kernels.ok("rmsprop")``). The bf16 copy of
+  tensor is the same arithmetic, in one C++ pass (``checks.ok("rmsprop")``). The bf16 copy of
   the weights is cast once per update, and on the update by hand written by that same pass.
 - **The update by hand.** Where the AMX kernels passed their checks, the forward and the
   backward are written out below (``forward``, ``backward``): the operators autograd runs for
@@ -30,17 +30,16 @@ The numbers behind each choice are in docs/choices/speed.md.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dqnrobot.agent.engine import kernels, ops
+from dqnrobot.agent.engine import checks, kernels, ops, switches
 from dqnrobot.agent.engine.allocator import keep_freed_memory
 from dqnrobot.agent.engine.kernels import SCALE
 from dqnrobot.errors import DqnRobotError
@@ -50,12 +49,12 @@ _CL = torch.channels_last
 _INPUT = (2, 30, 50)
 #: States per forward when the target-value cache fills itself from the replay memory.
 FILL_CHUNK = 128
-#: The kernel checks the update by hand needs (``kernels.CHECKS``).
+#: The kernel checks the update by hand needs (``checks.CHECKS``).
 BY_HAND_KERNELS = ("first_layer_amx", "second_layer_amx", "linear_amx", "pool_relu")
 #: The kernel checks whose kernels the fp32 engine runs (the rest are bf16 only).
 FP32_KERNELS = ("pool_relu", "rmsprop")
-#: False: the update always takes autograd (``DQNROBOT_BACKPROP=0``; tests switch it to compare).
-BY_HAND = os.environ.get("DQNROBOT_BACKPROP", "1") != "0"
+#: False: the update always takes autograd (``DQNROBOT_BY_HAND=0``; tests switch it to compare).
+BY_HAND = switches.on("DQNROBOT_BY_HAND")
 
 Weights = list[torch.Tensor]  # the eight parameters, bf16, in QNetwork.parameters() order
 
@@ -95,8 +94,9 @@ class CpuEngine:
         keep_freed_memory()
         self.dtype = dtype
         # oneDNN's convolutions, the pools and the kernels take NHWC tensors
-        self.online = online.to(memory_format=_CL)
-        self.target = target.to(memory_format=_CL)
+        # ignore: Module.to takes memory_format, torch's overloads leave it out
+        self.online = online.to(memory_format=_CL)  # type: ignore[call-overload]
+        self.target = target.to(memory_format=_CL)  # type: ignore[call-overload]
         self.flat = FlatParameters(self.online)
         self.optimizer = torch.optim.RMSprop(
             [self.flat.data],
@@ -111,10 +111,12 @@ class CpuEngine:
             and dtype == torch.bfloat16
             and BY_HAND
             and getattr(online, "input_shape", None) == _INPUT
-            and kernels.ok(*BY_HAND_KERNELS)
+            and checks.ok(*BY_HAND_KERNELS)
         )
         self.cache = (
-            TargetValueCache(config.replay_capacity, online.num_actions) if target_cache else None
+            TargetValueCache(config.replay_capacity, cast(int, online.num_actions))
+            if target_cache
+            else None
         )
         self._target_version: tuple[int, ...] | None = None
         self._target_bf16: Weights = []
@@ -122,9 +124,7 @@ class CpuEngine:
     def describe(self) -> dict[str, Any]:
         """What runs here, for config.json: this engine, how the update is computed and the
         kernels that passed their checks."""
-        passed = (
-            [n for n, r in kernels.check_results().items() if r == "ok"] if kernels.ok() else []
-        )
+        passed = [n for n, r in checks.check_results().items() if r == "ok"] if checks.ok() else []
         if self.dtype == torch.float32:  # the others are bf16 only
             passed = [n for n in passed if n in FP32_KERNELS]
         return {
@@ -140,7 +140,8 @@ class CpuEngine:
         """Q(s, .) float32 ``(B, 4)`` of ``net`` (the online or the target network)."""
         if states.dim() != 4 or tuple(states.shape[1:]) != net.input_shape:
             raise DqnRobotError(
-                f"QNetwork expects (B, {', '.join(map(str, net.input_shape))}), "
+                f"QNetwork expects (B, "
+                f"{', '.join(map(str, cast(tuple[int, ...], net.input_shape)))}), "
                 f"got {tuple(states.shape)}"
             )
         if self.dtype == torch.float32:
@@ -172,6 +173,7 @@ class CpuEngine:
         if self.by_hand:
             weights = self.flat.bf16()
             q_all, tape = forward(weights, obs, tape=True)
+            assert tape is not None  # forward(tape=True) returns one
             q_all.requires_grad_(True)
             with torch.enable_grad():  # autograd only from the loss back to Q(s, .)
                 loss = loss_fn(q_all)
@@ -213,7 +215,7 @@ class CpuEngine:
         return (
             not (group["momentum"] or group["centered"])
             and "square_avg" in self.optimizer.state[self.flat.data]
-            and kernels.ok(check)
+            and checks.ok(check)
         )
 
     def _step(self) -> None:
@@ -259,7 +261,7 @@ class CpuEngine:
             return
         flat.zero_grad()
         for p, grad in zip(flat.params, grads, strict=True):
-            p.grad.add_(grad)
+            cast(torch.Tensor, p.grad).add_(grad)  # a view of flat.grad (FlatParameters)
         self._step()
 
 
@@ -380,7 +382,7 @@ class FlatParameters:
     """
 
     def __init__(self, module: nn.Module) -> None:
-        self.params = list(module.parameters())
+        self.params: Weights = list(module.parameters())
         first = self.params[0]
         self.data = torch.zeros(sum(p.numel() for p in self.params), dtype=first.dtype)
         self.grad = torch.zeros_like(self.data)

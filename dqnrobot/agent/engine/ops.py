@@ -1,17 +1,21 @@
 """The CPU engine's autograd path, for CPUs where the update by hand cannot run (no AMX-BF16, a
 kernel that failed its check, ``DQNROBOT_AMX=0``): the bf16 network's layers as differentiable
 functions, each the plain PyTorch operators' bits, with a C++ kernel where one passed its check
-(``kernels.ok``):
+(``checks.ok``):
 
-    pool_relu(x)                 relu(max_pool2d(x, 2)) in one pass, forward and backward
-    first_conv(x, w, b, pixels)  conv2d(x, w, b) whose weight gradient is taken over row-unfolded
-                                 uint8 ``pixels`` (an 8x1 convolution over 16 channels, which
-                                 oneDNN runs faster than the 8x8 one over 2 channels)
-    first_layer(pixels, w, b)    pool_relu(first_conv(pixels / 255, w, b)), in one AMX pass
-                                 where ``first_layer_amx`` passed its check
-    second_layer(x, w, b)        pool_relu(conv2d(x, w, b)), in one AMX pass and with AMX
-                                 gradients where ``second_layer_amx`` passed
-    scale_pixels(pixels, scale, dtype)  (pixels.to(dtype) * scale).contiguous(channels_last)
+    pool_relu(x)                  relu(max_pool2d(x, 2)) in one pass, forward and backward
+    first_conv(x, weight, bias, pixels, scale)
+                                  conv2d(x, weight, bias) whose weight gradient is taken over
+                                  row-unfolded uint8 ``pixels`` (``kernels.first_conv_weight_grad``:
+                                  an 8x1 convolution over 16 channels, which oneDNN runs faster
+                                  than the 8x8 one over 2 channels)
+    first_layer(pixels, weight, bias, scale)
+                                  pool_relu(first_conv(pixels * scale, weight, bias)), in one AMX
+                                  pass where ``first_layer_amx`` passed its check
+    second_layer(x, weight, bias) pool_relu(conv2d(x, weight, bias)), in one AMX pass and with
+                                  AMX gradients where ``second_layer_amx`` passed
+    scale_pixels(pixels, scale, dtype)
+                                  (pixels.to(dtype) * scale).contiguous(channels_last)
 
 The fp32 engine runs the same functions on fp32 tensors: the kernels that take fp32 (pool_relu)
 run, the bf16-only ones (the AMX layers, the first conv's row-unfolded weight gradient) step
@@ -25,7 +29,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from dqnrobot.agent.engine import kernels
+from dqnrobot.agent.engine import checks, kernels
 from dqnrobot.agent.engine.kernels import SCALE, pixel_table
 
 _CL = torch.channels_last
@@ -58,7 +62,7 @@ def pool_relu(x: torch.Tensor) -> torch.Tensor:
         and x.dtype in (torch.bfloat16, torch.float32)
         and x.dim() == 4
         and x.is_contiguous(memory_format=_CL)
-        and kernels.ok("pool_relu")
+        and checks.ok("pool_relu")
     ):
         return _PoolReLU.apply(x)
     return torch.relu(F.max_pool2d(x, 2))
@@ -82,37 +86,10 @@ class _FirstConv(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
         (pixels,) = ctx.saved_tensors
-        grad_weight, grad_bias = first_conv_weight_grad(grad, pixels, ctx.weight_shape, ctx.scale)
+        grad_weight, grad_bias = kernels.first_conv_weight_grad(
+            grad, pixels, ctx.weight_shape, ctx.scale
+        )
         return None, grad_weight, grad_bias, None, None
-
-
-def first_conv_weight_grad(
-    grad: torch.Tensor, pixels: torch.Tensor, weight_shape: tuple[int, ...], scale: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight and bias gradients of ``conv2d(pixels * scale, w, b)`` for the output gradient
-    ``grad``, taken over the row-unfolded pixels."""
-    out_ch, in_ch, kh, kw = weight_shape
-    # rows[b, c * kw + j, y, x] = pixel[b, c, y, x + j] * scale: conv(rows, w_rows) with
-    # w_rows[o, c * kw + j, i, 0] = w[o, c, i, j] is the same sum as conv(x, w).
-    rows = kernels.module().unfold_rows(pixels, pixel_table(scale), kw)
-    shape_only = torch.empty(
-        (out_ch, in_ch * kw, kh, 1), dtype=rows.dtype, memory_format=_CL
-    )  # convolution_backward reads only the weight's shape when no input gradient is asked
-    _, grad_rows, grad_bias = torch.ops.aten.convolution_backward(
-        grad.contiguous(memory_format=_CL),
-        rows,
-        shape_only,
-        [out_ch],
-        [1, 1],
-        [0, 0],
-        [1, 1],
-        False,
-        [0, 0],
-        1,
-        [False, True, True],
-    )
-    grad_weight = grad_rows.reshape(out_ch, in_ch, kw, kh).permute(0, 1, 3, 2)
-    return grad_weight.contiguous(memory_format=_CL), grad_bias
 
 
 def first_conv(
@@ -136,7 +113,7 @@ def first_conv(
         and pixels.dtype == torch.uint8
         and x.dtype == torch.bfloat16
         and x.device.type == "cpu"
-        and kernels.ok("first_conv")
+        and checks.ok("first_conv")
     ):
         return _FirstConv.apply(x, weight, bias, pixels, scale)
     return F.conv2d(x, weight, bias)
@@ -164,7 +141,7 @@ class _FirstLayer(torch.autograd.Function):
         pixels, argmax = ctx.saved_tensors
         # Straight from the pooled gradient (bf16, as the bf16 output makes autograd hand it)
         # and the argmax, in oneDNN's order of the sums: the bits of pool_relu_bwd followed by
-        # _first_conv_weight_grad (first_layer_amx.cpp).
+        # kernels.first_conv_weight_grad (first_layer_amx.cpp).
         grad_weight, grad_bias = kernels.module().first_layer_wgrad(pixels, grad, argmax)
         return None, grad_weight, grad_bias
 
@@ -187,7 +164,7 @@ def first_layer(
         and tuple(weight.shape) == _AMX_WEIGHT
         and weight.dtype == bias.dtype == torch.bfloat16
         and scale == SCALE
-        and kernels.ok("first_layer_amx")
+        and checks.ok("first_layer_amx")
     ):
         return _FirstLayer.apply(pixels, weight, bias)
     x = scale_pixels(pixels, scale, weight.dtype)
@@ -249,7 +226,7 @@ def second_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> t
         and x.dtype == weight.dtype == bias.dtype == torch.bfloat16
         and tuple(x.shape[1:]) == _AMX_SECOND_INPUT
         and tuple(weight.shape) == _AMX_SECOND_WEIGHT
-        and kernels.ok("second_layer_amx", "pool_relu")
+        and checks.ok("second_layer_amx", "pool_relu")
     ):
         return _SecondLayer.apply(x, weight, bias)
     return pool_relu(F.conv2d(x, weight, bias))
@@ -265,7 +242,7 @@ def scale_pixels(
         dtype == torch.bfloat16
         and pixels.dtype == torch.uint8
         and pixels.device.type == "cpu"
-        and kernels.ok("scale_pixels")
+        and checks.ok("scale_pixels")
     ):
         return kernels.module().scale_pixels(pixels, pixel_table(scale))
     return (pixels.to(dtype) * scale).contiguous(memory_format=_CL)

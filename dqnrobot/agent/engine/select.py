@@ -15,80 +15,22 @@ computes natively.
     "fp32-fast"  the fp32 CPU engine, forced;
     "fp32"       the plain PyTorch engine, the reference.
 
-The ISA caps that oneDNN and ATen honour (``ONEDNN_MAX_CPU_ISA``, ``ATEN_CPU_CAPABILITY``) and
-``DQNROBOT_AMX=0`` count as the CPU lacking what they cap, so an AMX machine can exercise the
-choice an AVX2 machine makes.
+What the CPU has comes from engine/cpuinfo.py, where the ISA caps that oneDNN and ATen honour
+(``ONEDNN_MAX_CPU_ISA``, ``ATEN_CPU_CAPABILITY``) and ``DQNROBOT_AMX=0`` count as the CPU lacking
+what they cap, so an AMX machine can exercise the choice an AVX2 machine makes.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-import platform
 from dataclasses import dataclass
-from functools import cache
-from pathlib import Path
+
+from dqnrobot.agent.engine.cpuinfo import cpu_features
 
 #: ``config.precision`` values: the machine's choice, the bf16 CPU engine, the fp32 CPU engine,
 #: the plain PyTorch reference.
 PRECISIONS = ("auto", "bf16", "fp32-fast", "fp32")
 #: What "auto" may resolve to.
 RESOLVED = ("bf16", "fp32-fast", "fp32")
-
-#: The features that decide the engine, in the order ``bench train`` prints them: cpuinfo flag
-#: (x86 "flags", aarch64 "Features") -> the name users know.
-FEATURES = {
-    "amx_bf16": "AMX-BF16",
-    "avx512_bf16": "AVX512-BF16",
-    "avx512f": "AVX-512",
-    "avx2": "AVX2",
-    "fma": "FMA",
-    "asimd": "NEON",
-    "bf16": "ARM-BF16",
-}
-# oneDNN's ISA names from the widest down; a cap below "avx512_core_amx" hides AMX, a cap
-# below "avx512_core" hides AVX-512 (oneDNN docs, ONEDNN_MAX_CPU_ISA).
-_ONEDNN_WITH_AMX = ("avx512_core_amx", "avx512_core_amx_fp16", "avx10_1_512_amx", "all", "default")
-
-
-@cache
-def _cpuinfo_flags() -> frozenset[str]:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return frozenset(line.split(":", 1)[1].split())
-    return frozenset()
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), or what ``platform`` knows."""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("model name", "Model name", "Hardware")):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
-def cpu_features() -> dict[str, bool]:
-    """Each of :data:`FEATURES` (by its user-facing name): present on this CPU and not capped by
-    ``ONEDNN_MAX_CPU_ISA`` / ``ATEN_CPU_CAPABILITY`` / ``DQNROBOT_AMX=0``."""
-    flags = _cpuinfo_flags()
-    have = {name: flag in flags for flag, name in FEATURES.items()}
-    if platform.machine() in ("aarch64", "arm64"):
-        have["NEON"] = True  # every aarch64 CPU has Advanced SIMD
-    onednn = os.environ.get("ONEDNN_MAX_CPU_ISA", os.environ.get("DNNL_MAX_CPU_ISA", "")).lower()
-    aten = os.environ.get("ATEN_CPU_CAPABILITY", "").lower()
-    capped_below_avx512 = (onednn and not onednn.startswith("avx512")) or aten in (
-        "avx2",
-        "default",
-    )
-    if (onednn and onednn not in _ONEDNN_WITH_AMX) or capped_below_avx512:
-        have["AMX-BF16"] = False
-    if capped_below_avx512:
-        have["AVX-512"] = have["AVX512-BF16"] = False
-    if os.environ.get("DQNROBOT_AMX", "1") == "0":
-        have["AMX-BF16"] = False
-    return have
 
 
 @dataclass(frozen=True)
@@ -117,11 +59,11 @@ def native_bf16_update() -> tuple[bool, str]:
                 "over bf16 operators, never measured faster than fp32 on such a CPU"
             )
         return False, "no native bf16 instructions (AMX-BF16, AVX512-BF16, ARM-BF16)"
-    from dqnrobot.agent.engine import kernels
+    from dqnrobot.agent.engine import checks
     from dqnrobot.agent.engine.cpu import BY_HAND_KERNELS
 
-    if not kernels.ok(*BY_HAND_KERNELS):
-        results = kernels.check_results()
+    if not checks.ok(*BY_HAND_KERNELS):
+        results = checks.check_results()
         failed = [f"{n}: {results.get(n)}" for n in BY_HAND_KERNELS if results.get(n) != "ok"]
         return False, f"AMX-BF16, but the bf16 kernels do not run here ({'; '.join(failed)})"
     return True, "AMX-BF16 with the bf16 kernels built and matching torch's bits here"

@@ -93,7 +93,9 @@ def _run_here(
                     job.config,
                     job.seed,
                     job.run_dir,
-                    lambda d, k=job.key: bars.update(k, d),
+                    # ignore: mypy cannot type a lambda with a default argument against
+                    # Progress (a one-argument Callable); it is called with one
+                    lambda d, k=job.key: bars.update(k, d),  # type: ignore[misc]
                     method=job.method,
                     protocol=protocol,
                 )

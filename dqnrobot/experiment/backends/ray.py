@@ -17,8 +17,8 @@ from typing import Any
 
 from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment import store
 from dqnrobot.experiment.backends.base import Bars, Job, say, threads_per_job
+from dqnrobot.experiment.files import RunLock, atomic_write_bytes
 
 #: Files a task sends back after each test; checkpoint.pt last, so a driver killed while writing
 #: them leaves CSVs at least as long as the checkpoint records (the resume cuts them back).
@@ -124,7 +124,7 @@ def _write_files(rdir: Path, files: dict[str, bytes], order: Sequence[str]) -> N
     rdir.mkdir(parents=True, exist_ok=True)
     for name in order:
         if name in files:
-            store.atomic_write_bytes(rdir / name, files[name])
+            atomic_write_bytes(rdir / name, files[name])
 
 
 def _ray_task(
@@ -217,13 +217,13 @@ def run(
         q = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": here})
         task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
         tries: dict[str, int] = {}
-        locks: list[store.RunLock] = []
+        locks: list[RunLock] = []
         failed: dict[str, str] = {}
         bars = Bars(progress, todo)
         try:
             for job in todo:
                 # The driver holds the lock: the results live here, whichever node trains.
-                locks.append(store.RunLock(job.run_dir))
+                locks.append(RunLock(job.run_dir))
                 locks[-1].acquire()
 
             def submit(job: Job) -> Any:
@@ -269,6 +269,11 @@ def run(
                             continue  # its final result brings the same files
                         _write_files(by_key[key].run_dir, files, _SYNC_ORDER)
 
+            # A task is lost when Ray fails its ref: at once where its node's processes died (their
+            # connections close), but for a node gone with its connections left open (cut off, or
+            # powered down) only when gRPC's keepalive to the task's worker gives up: measured 356 s
+            # for a worker frozen past its raylet's death, the GCS having declared the node dead
+            # within 60 s. Bounded, so the run is then sent out again like any other.
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
                 drain()

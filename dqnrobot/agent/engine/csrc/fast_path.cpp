@@ -1,6 +1,6 @@
 // The fast path's hand-written CPU kernels (loaded by dqnrobot/agent/engine/kernels.py with
-// torch.utils.cpp_extension, compiled on first use). All give the reference's numbers bit for bit
-// (tests/test_kernels.py); they only skip work and memory traffic.
+// torch.utils.cpp_extension, compiled on first use). All give the PyTorch operators' numbers bit
+// for bit (tests/test_kernels.py); they only skip work and memory traffic.
 //
 // 1. pool_relu_fwd / pool_relu_bwd: fused 2x2 max-pool (stride 2, floor) + ReLU on channels-last
 //    tensors. ATen's max-pool of the 32x23x43 first-conv activation, its backward (a zero fill
@@ -123,7 +123,7 @@ torch::Tensor pool_relu_bwd(torch::Tensor gy, torch::Tensor idx, int64_t H, int6
 // Row unfold of uint8 frames for the first convolution: out[b, h, x, c * k + j] =
 // table[x[b, c, h, x + j]] (bf16), i.e. the (B, C * k, H, W - k + 1) channels-last input of an
 // equivalent k x 1 convolution. ``table`` maps a pixel 0..255 to its scaled bf16 value; the caller
-// builds it with the very torch ops of the reference path, so the values are the same bits.
+// builds it with the very torch ops of the operators' path, so the values are the same bits.
 torch::Tensor unfold_rows(torch::Tensor x, torch::Tensor table, int64_t k) {
   TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == torch::kUInt8 && x.dim() == 4,
               "x must be a (B, C, H, W) uint8 CPU tensor");

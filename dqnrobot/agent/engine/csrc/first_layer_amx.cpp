@@ -4,7 +4,7 @@
 //     = pool_relu_fwd(conv2d(pixels.to(bf16) * (1/255), weight, bias)), the same bits: the pooled
 //       bf16 (B, 32, 11, 21) channels-last output and the one-byte argmax of pool_relu_fwd.
 //   first_layer_wgrad(pixels, grad_pooled bf16 (B, 32, 11, 21), argmax)
-//     = the weight and bias gradients (bf16) that pool_relu_bwd + ops.first_conv_weight_grad
+//     = the weight and bias gradients (bf16) that pool_relu_bwd + kernels.first_conv_weight_grad
 //       (oneDNN's brgconv_bwd_w over the row-unfolded pixels) give, the same bits; see its comment.
 //
 // Why: the separate path writes the 2 MB (B = 32) conv activation, then reads it back to pool it;
@@ -135,7 +135,7 @@ void run(const uint8_t* x, const uint16_t* Wt, const float* bias, uint16_t* out,
 // The sums are rounded to bf16 once at the end. The bias gradient is one running fp32 sum over
 // (image, oh, column pair); oneDNN adds a pair's odd column first, this kernel the even one: the
 // same sum, as one of the two is zero (they lie in one pool window). Found from its source and by
-// experiment (dqnrobot bench orders, dqnrobot/bench/orders.py); other splits (16 + 5 or 16 + 16 pairs,
+// experiment (dqnrobot bench orders, dqnrobot/agent/engine/orders/); other splits (16 + 5 or 16 + 16 pairs,
 // zero-then-add per image) leave 0-4 of 4,096 weights one bf16 step off. Row 22 and column 42 of
 // the conv output take no gradient (the floor pool drops them) and are skipped: that could change
 // a bit only where a running sum is denormal (the tile unit flushes those).
