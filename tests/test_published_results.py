@@ -122,4 +122,3 @@ def test_all_published_results_fit_80_mb() -> None:
     assert total <= 80e6, f"results/ holds {total / 1e6:.1f} MB of committed files"
     # none of what a resume needs: the replay memory and the float32 networks stay local
     assert not [p for p in tracked if p.name in ("checkpoint.pt", "model.pt")]
-
