@@ -57,9 +57,11 @@ reproduce-beyond: install
 	$(RUN) plot --results $(PAPER)
 	$(RUN) report --results $(PAPER)
 
-# The same pipeline on experiments/quick.toml (fewer, shorter tests), into results/quick/.
+# The same pipeline on experiments/quick.toml (the paper's first 4 tests), into results/quick/.
+# SEEDS=N trains seeds 0..N-1 (5, the paper's, by default; fewer where a CPU is slow: README).
+SEEDS ?= 5
 reproduce-quick: install
-	$(RUN) run $(METHODS) --seeds 5 --protocol quick --out results/quick
+	$(RUN) run $(METHODS) --seeds $(SEEDS) --protocol quick --out results/quick
 	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results/quick || exit 1; done
 	$(RUN) evaluate method-d --track concave --results results/quick
 	$(RUN) plot --results results/quick

@@ -251,3 +251,20 @@ def test_the_published_f_runs_repeat_d_until_profit_sharing_switches_off() -> No
     shared = re.findall(r"seed (\d+): tests 1–(\d+)", line)
     assert f_seeds and shared == [(str(k), "20") for k in f_seeds], line
     assert _shared_tests_line(runs, "method-f", "method-e") == []  # no (e) runs published
+
+
+def test_the_published_g_runs_repeat_b_while_their_reuse_never_fires() -> None:
+    # (g) is (c) judging reuse on the probe, and (c) is (b) until a reuse fires: a (g) run whose
+    # reuse never fired is its seed's (b) run, row for row, and the report must say so
+    from dqnrobot.analysis.beyond import _shared_tests_line
+
+    runs = analysed_runs(Path(__file__).parents[1] / "results/paper")
+    never_fired = sorted(
+        r.seed
+        for r in runs
+        if r.method == "method-g" and pd.read_csv(r.path / "evals.csv")["reuse_fired"].sum() == 0
+    )
+    line = " ".join(_shared_tests_line(runs, "method-g", "method-b", "until its reuse fires"))
+    assert "until its reuse fires" in line
+    shared = dict(re.findall(r"seed (\d+): tests 1–(\d+)", line))
+    assert never_fired and all(shared[str(k)] == "50" for k in never_fired), line

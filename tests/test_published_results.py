@@ -8,6 +8,7 @@ the same relative path, since the reports name the folder they were written from
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -19,6 +20,7 @@ import pytest
 from dqnrobot.analysis.figures import plot_all
 from dqnrobot.analysis.report import render_report
 from dqnrobot.analysis.study_report import plot_study, render_study
+from dqnrobot.config import load_config
 from dqnrobot.experiment.study import load_study
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,3 +124,35 @@ def test_all_published_results_fit_80_mb() -> None:
     assert total <= 80e6, f"results/ holds {total / 1e6:.1f} MB of committed files"
     # none of what a resume needs: the replay memory and the float32 networks stay local
     assert not [p for p in tracked if p.name in ("checkpoint.pt", "model.pt")]
+
+
+REFERENCE = Path("results/reference")
+
+
+def _evals_without_wall_time(path: Path, tests: int | None = None) -> list[list[str]]:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    keep = [i for i, name in enumerate(header) if name != "wall_time"]
+    rows = [
+        [row.split(",")[i] for i in keep] for row in lines[1 : None if tests is None else tests + 1]
+    ]
+    return [[header[i] for i in keep], *rows]
+
+
+def test_the_quick_reference_is_the_paper_protocols_first_tests() -> None:
+    """experiments/quick.toml is the paper's protocol cut after its first tests, so each
+    published quick run (results/reference) is the first rows of the published paper run of the
+    same method and seed, on the engine both were trained with."""
+    tests = load_config("method-d", "quick").num_tests
+    runs = sorted((REPO / REFERENCE).glob("method-*/seed-*/evals.csv"))
+    assert len(runs) == 20, [str(p) for p in runs]  # methods (a)-(d) x seeds 0-4
+    for quick in runs:
+        rel = quick.relative_to(REPO / REFERENCE)
+        record = json.loads((quick.parent / "config.json").read_text())
+        paper = json.loads((REPO / PAPER / rel.parent / "config.json").read_text())
+        assert record["protocol"] == "quick", rel
+        # The same engine (today's record adds precision, requested and why to the paper's keys)
+        assert {k: record["engine"].get(k) for k in paper["engine"]} == paper["engine"], rel
+        ours = _evals_without_wall_time(quick)
+        assert len(ours) == 1 + tests, rel  # the header and one row per test
+        assert ours == _evals_without_wall_time(REPO / PAPER / rel, tests=tests), rel

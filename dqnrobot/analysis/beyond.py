@@ -284,10 +284,20 @@ F, G = "method-f", "method-g"
 B, C, D = "method-b", "method-c", "method-d"
 
 
-def _shared_tests_line(runs: list[Run], method: str, base: str) -> list[str]:
+def _shared_tests_line(
+    runs: list[Run], method: str, base: str, until: str = "until the switch"
+) -> list[str]:
     """A line saying over how many first tests each seed's ``method`` run repeats the ``base``
     run of the same seed row for row (evals.csv, wall times aside): (f) is (d) until Profit
-    Sharing switches off, so those tests are one measurement, not two."""
+    Sharing switches off, (g) is (b) until its reuse first fires, so those tests are one
+    measurement, not two.
+
+    Args:
+        runs: the analysed runs.
+        method: the method that repeats ``base`` for a while.
+        base: the method it repeats.
+        until: what ends the repetition, as the line says it.
+    """
     by_key = {(r.method, r.seed): r for r in runs}
     shared = {}
     for (m, seed), run in sorted(by_key.items()):
@@ -303,7 +313,7 @@ def _shared_tests_line(runs: list[Run], method: str, base: str) -> list[str]:
     per_seed = ", ".join(f"seed {k}: tests 1–{t}" for k, t in shared.items())
     return [
         f"Each {_short(method)} run repeats the {_short(base)} run of its seed row for row "
-        f"(evals.csv, wall times aside) until the switch ({per_seed}): over those tests the "
+        f"(evals.csv, wall times aside) {until} ({per_seed}): over those tests the "
         f"{_short(method)} − {_short(base)} rows compare {_short(base)}'s runs with copies of "
         "some of them, one measurement, not two.",
         "",
@@ -515,6 +525,7 @@ def methods_section(runs: list[Run]) -> list[str]:
             "",
             *_reuse_lines(evals, n),
             "",
+            *_shared_tests_line(runs, G, B, "until its reuse first fires, if ever"),
         ]
     else:
         lines += [f"No run of {G} is analysed.", ""]
