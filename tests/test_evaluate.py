@@ -15,7 +15,6 @@ from dqnrobot.agent.network import QNetwork
 from dqnrobot.analysis.video import FRAME_HEIGHT, VIDEO_START, write_video
 from dqnrobot.config import load_config
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.checkpoint import save_target_network
 from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.experiment.evaluate import (
     evaluate_method,
@@ -24,6 +23,7 @@ from dqnrobot.experiment.evaluate import (
     single_thread,
 )
 from dqnrobot.experiment.record import read_config_record
+from dqnrobot.experiment.saved_state import save_target_network
 from dqnrobot.layout import EVAL_COLUMNS, EVAL_TRAJECTORY_COLUMNS
 
 CAP = 12  # test_max_steps of the fake runs: short episodes keep the test fast

@@ -21,8 +21,8 @@ from protocols import FOUR_TESTS, as_sets
 
 from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.checkpoint import load_checkpoint
 from dqnrobot.experiment.files import CsvLog
+from dqnrobot.experiment.saved_state import load_checkpoint
 
 # 4 tests: checkpoints at steps 250, 300, 350, 400 (the protocol of tests/test_resume.py).
 SETS = as_sets(FOUR_TESTS)

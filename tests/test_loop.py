@@ -13,8 +13,8 @@ from protocols import THREE_TESTS_NO_PROBE, as_sets
 
 from dqnrobot.agent.engine import select
 from dqnrobot.config import load_config
-from dqnrobot.experiment.checkpoint import load_checkpoint
 from dqnrobot.experiment.loop import run_test, train_seed
+from dqnrobot.experiment.saved_state import load_checkpoint
 
 # 200 warm-up steps, then 3 tests 50 steps apart: 350 steps and 150 minibatch updates.
 TINY = THREE_TESTS_NO_PROBE

@@ -18,8 +18,8 @@ from dqnrobot.analysis.claims import evaluate_claims
 from dqnrobot.analysis.report import write_report
 from dqnrobot.analysis.results import load_probe, probe_scores
 from dqnrobot.config import load_config
-from dqnrobot.experiment.checkpoint import load_checkpoint
 from dqnrobot.experiment.loop import train_seed
+from dqnrobot.experiment.saved_state import load_checkpoint
 from dqnrobot.layout import find_runs
 from dqnrobot.world.physics import Physics, RobotSpec
 from dqnrobot.world.reversal import starts_needing_reversal, survives_without_reversing

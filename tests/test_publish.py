@@ -18,11 +18,11 @@ from dqnrobot.analysis import results as res
 from dqnrobot.analysis.report import write_report
 from dqnrobot.cli import app
 from dqnrobot.config import load_config
-from dqnrobot.experiment.checkpoint import load_target_network_state
 from dqnrobot.experiment.evaluate import evaluate_method
 from dqnrobot.experiment.files import move_aside
 from dqnrobot.experiment.loop import train_seed
 from dqnrobot.experiment.publish import publish
+from dqnrobot.experiment.saved_state import load_target_network_state
 
 SETS = as_sets(TWO_SHORT_TESTS)  # 2 tests of a few dozen steps, the probe on
 _PUBLISHED = (

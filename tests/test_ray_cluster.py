@@ -32,7 +32,7 @@ import pytest
 from helpers import RING, evals_rows, run_command, run_digest
 from protocols import THREE_TESTS, as_sets
 
-from dqnrobot.experiment.checkpoint import load_checkpoint
+from dqnrobot.experiment.saved_state import load_checkpoint
 
 pytest.importorskip("ray")
 psutil = pytest.importorskip("psutil")  # ray brings it along

@@ -19,7 +19,6 @@ from protocols import FOUR_TESTS, as_sets
 
 from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.checkpoint import load_checkpoint, save_checkpoint
 from dqnrobot.experiment.files import (
     CsvLog,
     RunLock,
@@ -27,6 +26,7 @@ from dqnrobot.experiment.files import (
     atomic_write_text,
     truncate_to,
 )
+from dqnrobot.experiment.saved_state import load_checkpoint, save_checkpoint
 
 # 4 tests: the first checkpoint comes at step 250, then 150 more steps to kill in.
 SETS = as_sets(FOUR_TESTS)

@@ -25,9 +25,9 @@ import pandas as pd
 import torch
 
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.checkpoint import load_target_network_state
 from dqnrobot.experiment.files import atomic_write_text
 from dqnrobot.experiment.rollout import Episode, StepHook, greedy_episode
+from dqnrobot.experiment.saved_state import load_target_network_state
 from dqnrobot.layout import (
     EVAL_COLUMNS,
     EVAL_TEST,

@@ -32,12 +32,6 @@ from dqnrobot.config import Config
 from dqnrobot.env_state import restore, snapshot
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment import faults
-from dqnrobot.experiment.checkpoint import (
-    atomic_torch_save,
-    load_checkpoint,
-    save_checkpoint,
-    save_target_network,
-)
 from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.experiment.files import (
     CsvLog,
@@ -55,6 +49,12 @@ from dqnrobot.experiment.record import (
     run_identity,
 )
 from dqnrobot.experiment.rollout import greedy_episode
+from dqnrobot.experiment.saved_state import (
+    atomic_torch_save,
+    load_checkpoint,
+    save_checkpoint,
+    save_target_network,
+)
 from dqnrobot.world.reversal import starts_needing_reversal
 from dqnrobot.world.track import load_track
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 from dqnrobot import layout
 from dqnrobot.errors import DqnRobotError
-from dqnrobot.experiment.checkpoint import save_target_network
 from dqnrobot.experiment.files import atomic_write_bytes
+from dqnrobot.experiment.saved_state import save_target_network
 
 #: The per-step logs of a run that are published compressed (the small ones stay plain).
 COMPRESSED_LOGS = (layout.TRAIN_CSV, layout.TRAJECTORIES_CSV, layout.PROBE_CSV)
