@@ -397,6 +397,82 @@ def test_linear_gradients_on_amx_are_mm_bit_for_bit(m: int, n: int, k: int) -> N
         assert _same_bits(ext.mm_nn(grad, w), grad.mm(w))  # the input gradient
 
 
+# ---------------------------------------------------------------------------- fp32 pooled layers
+def _pooled_case(batch: int, channels: int, side: tuple[int, int], seed: int) -> tuple:
+    """A layer's float32 input, weights, bias, pooled gradient and argmax, with ties and cut
+    windows (integer-valued inputs in every other channel, a negative bias on some filters)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand((batch, channels, *side), generator=g)
+    x[:, ::2] = torch.randint(0, 3, x[:, ::2].shape, generator=g).float()
+    x = x.contiguous(memory_format=CL)
+    w = (torch.randn(32, channels, 8, 8, generator=g) * 0.05).contiguous(memory_format=CL)
+    b = torch.randn(32, generator=g) * 0.1
+    b[:4] = -1e3  # these filters' maxima never pass the ReLU: no gradient
+    pooled, argmax = kernels.module().pool_relu_fwd(F.conv2d(x, w, b), True)
+    grad = torch.randn(pooled.shape, generator=g).contiguous(memory_format=CL)
+    return x, w, b, grad, argmax
+
+
+@pytest.mark.parametrize(
+    "batch, channels, side",
+    [(32, 2, (30, 50)), (1, 2, (30, 50)), (7, 32, (11, 21)), (32, 32, (11, 21)), (3, 5, (12, 17))],
+)
+def test_pooled_conv_grads_lie_within_float32_rounding_of_the_exact_sums(
+    batch: int, channels: int, side: tuple[int, int]
+) -> None:
+    x, w, b, grad, argmax = _pooled_case(batch, channels, side, seed=batch + channels)
+    gx, gw, gb = kernels.module().pooled_conv_grads(x, w, grad, argmax, True)
+    assert gx.is_contiguous(memory_format=CL) and gw.is_contiguous(memory_format=CL)
+    assert checks.pooled_grads_outside_bound(x, w, grad, argmax, (gx, gw, gb)) == []
+    assert (gw.abs().sum() > 0) and bool((gb[:4] == 0).all())  # the cut filters got nothing
+    # and the same bits every time (a fixed order of the sums)
+    again = kernels.module().pooled_conv_grads(x, w, grad, argmax, True)
+    assert all(torch.equal(a, b) for a, b in zip((gx, gw, gb), again, strict=True))
+
+
+@pytest.mark.parametrize("fault", ["dropped window", "wrong position"])
+def test_the_rounding_bound_catches_a_faulty_kernel(fault: str) -> None:
+    x, w, _, grad, argmax = _pooled_case(32, 2, (30, 50), seed=5)
+    # the windows of one filter that passed, as (b, oh, ow, o) indices into the argmax
+    passed = (argmax[..., 8] < 4).nonzero()
+    assert len(passed) > 100
+    wrong = argmax.clone()
+    if fault == "dropped window":  # the largest of one filter's gradients is left out
+        b, oh, ow = passed[grad[passed[:, 0], 8, passed[:, 1], passed[:, 2]].abs().argmax()]
+        wrong[b, oh, ow, 8] = 4
+    else:  # every window of one filter takes its gradient one pixel to the right
+        for b, oh, ow in passed:
+            wrong[b, oh, ow, 8] = wrong[b, oh, ow, 8] ^ 1
+    _, gw, gb = kernels.module().pooled_conv_grads(x, w, grad, wrong, False)
+    outside = checks.pooled_grads_outside_bound(x, w, grad, argmax, (None, gw, gb))
+    expected = ["weight_grad", "bias_grad"] if fault == "dropped window" else ["weight_grad"]
+    assert outside == expected
+
+
+@pytest.mark.parametrize("requires_input_grad", [False, True])
+def test_the_fp32_layers_forward_is_the_operators_and_backward_their_gradients(
+    requires_input_grad: bool,
+) -> None:
+    x, w, b, grad, _ = _pooled_case(7, 32, (11, 21), seed=9)
+    leaves = [t.clone().requires_grad_(True) for t in (x, w, b)]
+    refs = [t.clone().requires_grad_(True) for t in (x, w, b)]
+    leaves[0].requires_grad_(requires_input_grad)
+    y = ops.pooled_conv_layer(*leaves)
+    assert y.grad_fn is not None and "PooledConvLayer" in type(y.grad_fn).__name__
+    y_ref = _torch_pool_relu(F.conv2d(*refs))
+    assert torch.equal(y, y_ref)  # the forward: the operators' bits
+    y.backward(grad)
+    y_ref.backward(grad)
+    for mine, ref in zip(leaves, refs, strict=True):
+        if not mine.requires_grad:
+            assert mine.grad is None
+            continue
+        # another order of the same sums: float32's rounding apart, far below the gradients
+        assert torch.allclose(mine.grad, ref.grad, rtol=0, atol=1e-5 * ref.grad.abs().max())
+    with torch.no_grad():
+        assert torch.equal(ops.pooled_conv_layer(x, w, b), y_ref.detach())
+
+
 # ---------------------------------------------------------------------------- self-checks
 def test_every_kernel_passes_its_self_check_or_says_why_not() -> None:
     results = checks.run_checks(warn=False)

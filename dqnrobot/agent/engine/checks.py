@@ -2,7 +2,9 @@
 replaces on a probe batch (``CHECKS``), once per process, when the first caller asks
 (:func:`ok`).
 
-Each kernel reproduces the bits of the operators it replaces: the AMX ones follow the order of
+Each kernel reproduces the bits of the operators it replaces (but ``pooled_grads``, the fp32
+engine's layer gradients, whose sums run in another order: it is held to float32's rounding
+bound against float64 sums instead): the AMX ones follow the order of
 sums of particular oneDNN kernels (docs/choices/speed.md), which another torch may change
 (``dqnrobot bench orders`` finds those orders again: engine/orders/). A kernel that differs in
 any bit is not used, with one warning line naming it, and its caller takes the operators.
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -208,6 +211,75 @@ def _check_linear() -> str:
     return _diff(**pairs)
 
 
+def pooled_grads_outside_bound(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    grad: torch.Tensor,
+    argmax: torch.Tensor,
+    grads: tuple[torch.Tensor | None, torch.Tensor, torch.Tensor],
+) -> list[str]:
+    """Which of a pooled layer's gradients ``grads`` = (input or None, weight, bias), for the
+    pooled gradient ``grad`` and ``pool_relu_fwd``'s ``argmax``, lie outside float32's rounding
+    bound of the exact sums.
+
+    A float32 sum computed by a summation tree of depth d lies within gamma(d + 1) =
+    (d + 1) u / (1 - (d + 1) u) (u = 2^-24) of the exact sum, relative to the sum of the
+    products' magnitudes (Higham, Accuracy and Stability of Numerical Algorithms, §4.2). An
+    input gradient sums at most O * K * K products; the kernel sums a weight's or a bias's
+    gradient per batch element over its windows, then over the batch elements, so d <= Ho * Wo +
+    B (csrc/pooled_grads.cpp). The exact sums are float64 convolution gradients of the same
+    float32 numbers (2^-53 from exact). Measured: a wrong window code misses by far more than
+    this bound, and so does one window left out of the first layer's 7,392 at batch 32
+    (tests/test_kernels.py)."""
+    ext = kernels.module()
+    o, _, kh, kw = weight.shape
+    h, w = x.shape[2] - kh + 1, x.shape[3] - kw + 1
+    # the convolution's output gradient, scattered exactly (pool_relu_bwd copies each value)
+    grad_conv = ext.pool_relu_bwd(grad, argmax, h, w).double()
+    mask = [grads[0] is not None, True, True]
+
+    def conv_grads(g: torch.Tensor, xd: torch.Tensor, wd: torch.Tensor) -> Any:
+        return torch.ops.aten.convolution_backward(
+            g, xd, wd, [o], [1, 1], [0, 0], [1, 1], False, [0, 0], 1, mask
+        )
+
+    exact = conv_grads(grad_conv, x.double(), weight.double())
+    size = conv_grads(grad_conv.abs(), x.double().abs(), weight.double().abs())
+    depth = grad.shape[2] * grad.shape[3] + x.shape[0]
+    terms = {"input": o * kh * kw, "weight": depth, "bias": depth}
+    outside = []
+    for part, mine, want, mag in zip(terms, grads, exact, size, strict=True):
+        if mine is None:
+            continue
+        u = 2.0**-24 * (terms[part] + 1)
+        bound = u / (1 - u) * mag
+        if mine.shape != want.shape or not bool(((mine.double() - want).abs() <= bound).all()):
+            outside.append(f"{part}_grad")
+    return outside
+
+
+def _check_pooled_grads() -> str:
+    """The fp32 layers' gradients within float32's rounding bound of the exact sums
+    (:func:`pooled_grads_outside_bound`), on both layers' shapes; the operators give other bits
+    (oneDNN sums in another order), so bits are not what is compared here."""
+    ext = kernels.module()
+    differs = []
+    for name, batch, x_shape, w_shape, input_grad in (
+        ("first layer", 32, (2, 30, 50), (32, 2, 8, 8), False),
+        ("second layer", 7, (32, 11, 21), (32, 32, 8, 8), True),
+    ):
+        g = torch.Generator().manual_seed(batch)
+        x = torch.rand((batch, *x_shape), generator=g).contiguous(memory_format=_CL)
+        w = (torch.randn(w_shape, generator=g) * 0.05).contiguous(memory_format=_CL)
+        b = torch.randn(w_shape[0], generator=g) * 0.1
+        pooled, argmax = ext.pool_relu_fwd(F.conv2d(x, w, b), True)
+        grad = torch.randn(pooled.shape, generator=g).contiguous(memory_format=_CL)
+        gx, gw, gb = ext.pooled_conv_grads(x, w, grad, argmax, input_grad)
+        grads = (gx if input_grad else None, gw, gb)
+        differs += [f"{name} {p}" for p in pooled_grads_outside_bound(x, w, grad, argmax, grads)]
+    return f"{', '.join(differs)} beyond float32's rounding bound" if differs else ""
+
+
 def _check_rmsprop() -> str:
     """torch's RMSprop and the kernel side by side on awkward data (wide magnitudes, exact
     zeros, tiny and huge averages) for a few steps."""
@@ -272,6 +344,7 @@ CHECKS: dict[str, Callable[[], str]] = {
     "first_layer_amx": _check_first_layer,
     "second_layer_amx": _check_second_layer,
     "linear_amx": _check_linear,
+    "pooled_grads": _check_pooled_grads,
     "rmsprop": _check_rmsprop,
     "rmsprop_bf16_grads": _check_rmsprop_bf16_grads,
 }

@@ -3,9 +3,11 @@
 
 The fp32 engine is the bf16 one without the casts and without the update by hand (whose kernels
 are AMX, bf16 only): the same layout, pool order, fused pool + ReLU, flat RMSProp and target-value
-cache, autograd over the layers of ``ops.py`` in fp32. It is what CPUs without native bf16 get
-(engine/select.py); its numbers are fp32's, not the plain engine's bits (oneDNN sums a
-channels-last convolution in another order), and it learns like the plain engine
+cache, autograd over the layers of ``ops.py`` in fp32, whose convolution gradients are taken only
+where the pool and the ReLU let the gradient through (``ops.pooled_conv_layer``). It is what
+CPUs without native bf16 get (engine/select.py); its numbers are fp32's, not the plain engine's
+bits (oneDNN sums a channels-last convolution in another order, the gradients are summed in the
+kernel's order), and it learns like the plain engine
 (tests/test_fast_path.py).
 
 What it does differently from the plain engine, each changing no number:
@@ -52,7 +54,9 @@ FILL_CHUNK = 128
 #: The kernel checks the update by hand needs (``checks.CHECKS``).
 BY_HAND_KERNELS = ("first_layer_amx", "second_layer_amx", "linear_amx", "pool_relu")
 #: The kernel checks whose kernels the fp32 engine runs (the rest are bf16 only).
-FP32_KERNELS = ("pool_relu", "rmsprop")
+FP32_KERNELS = ("pool_relu", "pooled_grads", "rmsprop")
+#: The kernel checks whose kernels only the fp32 engine runs (the bf16 one runs all the others).
+FP32_ONLY_KERNELS = ("pooled_grads",)
 #: False: the update always takes autograd (``DQNROBOT_BY_HAND=0``; tests switch it to compare).
 BY_HAND = switches.on("DQNROBOT_BY_HAND")
 
@@ -127,6 +131,8 @@ class CpuEngine:
         passed = [n for n, r in checks.check_results().items() if r == "ok"] if checks.ok() else []
         if self.dtype == torch.float32:  # the others are bf16 only
             passed = [n for n in passed if n in FP32_KERNELS]
+        else:
+            passed = [n for n in passed if n not in FP32_ONLY_KERNELS]
         return {
             "name": "cpu-bf16" if self.dtype == torch.bfloat16 else "cpu-fp32",
             "update": "by hand" if self.by_hand else "autograd",

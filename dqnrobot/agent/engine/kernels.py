@@ -39,6 +39,7 @@ _SOURCES = [
         "second_conv_amx.cpp",
         "linear_amx.cpp",
         "rmsprop.cpp",
+        "pooled_grads.cpp",
     )
 ]
 #: False: never build or use the kernels (``DQNROBOT_KERNELS=0``; tests switch it to compare).

@@ -16,10 +16,13 @@ functions, each the plain PyTorch operators' bits, with a C++ kernel where one p
                                   AMX gradients where ``second_layer_amx`` passed
     scale_pixels(pixels, scale, dtype)
                                   (pixels.to(dtype) * scale).contiguous(channels_last)
+    pooled_conv_layer(x, weight, bias)
+                                  pool_relu(conv2d(x, weight, bias)) in float32, its backward
+                                  from the pooled gradient (``pooled_grads``)
 
-The fp32 engine runs the same functions on fp32 tensors: the kernels that take fp32 (pool_relu)
-run, the bf16-only ones (the AMX layers, the first conv's row-unfolded weight gradient) step
-aside for the operators.
+The fp32 engine runs the same functions on fp32 tensors: both layers are pooled_conv_layer (the
+operators' forward, the gradients only where the pool and the ReLU pass them), the bf16-only
+kernels (the AMX layers, the first conv's row-unfolded weight gradient) step aside.
 """
 
 from __future__ import annotations
@@ -66,6 +69,55 @@ def pool_relu(x: torch.Tensor) -> torch.Tensor:
     ):
         return _PoolReLU.apply(x)
     return torch.relu(F.max_pool2d(x, 2))
+
+
+# ---------------------------------------------------------------------------- fp32 layer
+class _PooledConvLayer(torch.autograd.Function):
+    """pool_relu(conv2d(x, weight, bias)) in float32 whose backward takes the gradients only
+    where the pool and the ReLU pass them (``kernels.pooled_conv_grads``)."""
+
+    @staticmethod
+    def forward(
+        ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
+    ) -> torch.Tensor:
+        want_grad = any(ctx.needs_input_grad)
+        y, argmax = kernels.module().pool_relu_fwd(F.conv2d(x, weight, bias), want_grad)
+        if want_grad:
+            ctx.save_for_backward(x, weight, argmax)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Any, ...]:
+        x, weight, argmax = ctx.saved_tensors
+        grad_x, grad_weight, grad_bias = kernels.module().pooled_conv_grads(
+            x, weight, grad, argmax, bool(ctx.needs_input_grad[0])
+        )
+        return (grad_x if ctx.needs_input_grad[0] else None), grad_weight, grad_bias
+
+
+def pooled_conv_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``relu(max_pool2d(conv2d(x, weight, bias), 2))`` (stride 1, no padding), differentiable;
+    for float32 channels-last CPU tensors with the pooled gradients kernel where it passed its
+    check (the fp32 engine's layers: the forward is the operators', the backward skips the 3/4
+    or more of the convolution's output gradient that the pool and the ReLU make zero), else the
+    operators (``pool_relu(conv2d(...))``).
+
+    Args:
+        x: ``(B, C, H, W)`` input; weight ``(O, C, K, K)``; bias ``(O,)``.
+    """
+    if (
+        x.device.type == "cpu"
+        and x.dtype == weight.dtype == bias.dtype == torch.float32
+        and x.dim() == 4
+        and x.is_contiguous(memory_format=_CL)
+        and weight.is_contiguous(memory_format=_CL)
+        and checks.ok("pool_relu", "pooled_grads")
+    ):
+        if not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)):
+            # no backward to come (Q-values, target values): no argmax to write either
+            return kernels.module().pool_relu_fwd(F.conv2d(x, weight, bias), False)[0]
+        return _PooledConvLayer.apply(x, weight, bias)
+    return pool_relu(F.conv2d(x, weight, bias))
 
 
 # ---------------------------------------------------------------------------- first conv
@@ -168,6 +220,8 @@ def first_layer(
     ):
         return _FirstLayer.apply(pixels, weight, bias)
     x = scale_pixels(pixels, scale, weight.dtype)
+    if weight.dtype == torch.float32:
+        return pooled_conv_layer(x, weight, bias)
     return pool_relu(first_conv(x, weight, bias, pixels, scale))
 
 
@@ -229,6 +283,8 @@ def second_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> t
         and checks.ok("second_layer_amx", "pool_relu")
     ):
         return _SecondLayer.apply(x, weight, bias)
+    if weight.dtype == torch.float32:
+        return pooled_conv_layer(x, weight, bias)
     return pool_relu(F.conv2d(x, weight, bias))
 
 

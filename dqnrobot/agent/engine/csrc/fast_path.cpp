@@ -24,6 +24,9 @@
 // 5. rmsprop_step (rmsprop.cpp): torch.optim.RMSprop's step over the flat parameters in one pass.
 //
 // 6. linear_fwd, mm_tn, mm_nn (linear_amx.cpp): the fully connected layers' matrix products, AMX.
+//
+// 7. pooled_conv_grads (pooled_grads.cpp): a conv + pool + ReLU layer's float32 gradients, taken
+//    only where the pool and the ReLU let the gradient through (the fp32 engine, any ISA).
 #include <torch/extension.h>
 #include <cstdint>
 #include <cstring>
@@ -36,19 +39,24 @@ template <typename T> static inline float tof(T v);
 template <> inline float tof<float>(float v) { return v; }
 template <> inline float tof<uint16_t>(uint16_t v) { return bf2f(v); }
 
-// x: (B, H, W, C) contiguous (an NHWC tensor's memory); y: (B, Ho, Wo, C); idx: same as y or null
-template <typename T>
-static void fwd_kernel(const T* x, T* y, uint8_t* idx, int64_t B, int64_t H, int64_t W, int64_t C) {
+// x: (B, H, W, C) contiguous (an NHWC tensor's memory); y: (B, Ho, Wo, C); idx: same as y (kIdx).
+// __restrict pointers and the argmax as a template switch (not a null test in the loop) let the
+// compiler turn the comparisons into vector selects: measured 0.18 ms against 5.5 ms for a
+// (32, 32, 23, 43) float32 input on an AVX2 core, whose branches on random-signed activations
+// are mispredicted half the time.
+template <typename T, bool kIdx>
+static void fwd_kernel(const T* __restrict x, T* __restrict y, uint8_t* __restrict idx, int64_t B,
+                       int64_t H, int64_t W, int64_t C) {
   const int64_t Ho = H / 2, Wo = W / 2;
   for (int64_t b = 0; b < B; ++b)
     for (int64_t oh = 0; oh < Ho; ++oh)
       for (int64_t ow = 0; ow < Wo; ++ow) {
-        const T* p00 = x + ((b * H + 2 * oh) * W + 2 * ow) * C;
-        const T* p01 = p00 + C;
-        const T* p10 = p00 + W * C;
-        const T* p11 = p10 + C;
-        T* out = y + ((b * Ho + oh) * Wo + ow) * C;
-        uint8_t* io = idx ? idx + ((b * Ho + oh) * Wo + ow) * C : nullptr;
+        const T* __restrict p00 = x + ((b * H + 2 * oh) * W + 2 * ow) * C;
+        const T* __restrict p01 = p00 + C;
+        const T* __restrict p10 = p00 + W * C;
+        const T* __restrict p11 = p10 + C;
+        T* __restrict out = y + ((b * Ho + oh) * Wo + ow) * C;
+        uint8_t* __restrict io = kIdx ? idx + ((b * Ho + oh) * Wo + ow) * C : nullptr;
         for (int64_t c = 0; c < C; ++c) {
           float v0 = tof<T>(p00[c]), v1 = tof<T>(p01[c]), v2 = tof<T>(p10[c]), v3 = tof<T>(p11[c]);
           float m = v0; uint8_t k = 0; T mv = p00[c];
@@ -58,9 +66,15 @@ static void fwd_kernel(const T* x, T* y, uint8_t* idx, int64_t B, int64_t H, int
           if (v3 > m || std::isnan(v3)) { m = v3; k = 3; mv = p11[c]; }
           bool pos = m > 0.f;
           out[c] = (pos || std::isnan(m)) ? mv : T(0);
-          if (io) io[c] = pos ? k : 4;   // 4: the ReLU cut it, no gradient
+          if constexpr (kIdx) io[c] = pos ? k : 4;   // 4: the ReLU cut it, no gradient
         }
       }
+}
+
+template <typename T>
+static void fwd(const T* x, T* y, uint8_t* idx, int64_t B, int64_t H, int64_t W, int64_t C) {
+  if (idx) fwd_kernel<T, true>(x, y, idx, B, H, W, C);
+  else fwd_kernel<T, false>(x, y, nullptr, B, H, W, C);
 }
 
 static void check_input(const torch::Tensor& x, const char* name) {
@@ -80,14 +94,14 @@ std::vector<torch::Tensor> pool_relu_fwd(torch::Tensor x, bool want_idx) {
   torch::Tensor idx;
   if (want_idx) idx = torch::empty({B, H / 2, W / 2, C}, x.options().dtype(torch::kUInt8));
   if (x.scalar_type() == torch::kBFloat16)
-    fwd_kernel<uint16_t>((const uint16_t*)x.data_ptr(), (uint16_t*)y.data_ptr(), want_idx ? idx.data_ptr<uint8_t>() : nullptr, B, H, W, C);
+    fwd<uint16_t>((const uint16_t*)x.data_ptr(), (uint16_t*)y.data_ptr(), want_idx ? idx.data_ptr<uint8_t>() : nullptr, B, H, W, C);
   else
-    fwd_kernel<float>(x.data_ptr<float>(), y.data_ptr<float>(), want_idx ? idx.data_ptr<uint8_t>() : nullptr, B, H, W, C);
+    fwd<float>(x.data_ptr<float>(), y.data_ptr<float>(), want_idx ? idx.data_ptr<uint8_t>() : nullptr, B, H, W, C);
   return {y, idx};
 }
 
 template <typename T>
-static void bwd_kernel(const T* gy, const uint8_t* idx, T* gx, int64_t B, int64_t H, int64_t W, int64_t C) {
+static void bwd_kernel(const T* __restrict gy, const uint8_t* __restrict idx, T* __restrict gx, int64_t B, int64_t H, int64_t W, int64_t C) {
   const int64_t Ho = H / 2, Wo = W / 2;
   for (int64_t b = 0; b < B; ++b)
     for (int64_t h = 0; h < H; ++h) {
@@ -190,6 +204,9 @@ std::vector<torch::Tensor> second_layer_fwd(torch::Tensor x, torch::Tensor weigh
 torch::Tensor linear_fwd(torch::Tensor x, torch::Tensor W, torch::Tensor bias);
 torch::Tensor mm_tn(torch::Tensor g, torch::Tensor h);
 torch::Tensor mm_nn(torch::Tensor g, torch::Tensor W);
+// pooled_grads.cpp
+std::vector<torch::Tensor> pooled_conv_grads(torch::Tensor x, torch::Tensor weight, torch::Tensor grad,
+                                             torch::Tensor argmax, bool want_input_grad);
 // rmsprop.cpp
 bool rmsprop_ready();
 void rmsprop_step(torch::Tensor param, torch::Tensor grad, torch::Tensor square_avg, double lr, double alpha,
@@ -215,5 +232,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("scale_pixels", &scale_pixels, "uint8 frames -> scaled bf16, channels-last");
   m.def("unfold_rows", &unfold_rows, "uint8 frames -> bf16 row-unfolded NHWC conv input");
   m.def("pool_relu_fwd", &pool_relu_fwd, "relu(max_pool2d(x, 2)) and argmax bytes, NHWC");
+  m.def("pooled_conv_grads", &pooled_conv_grads,
+        "float32 input, weight and bias gradients of pool_relu(conv2d) from the pooled gradient");
   m.def("pool_relu_bwd", &pool_relu_bwd, "gradient of pool_relu_fwd w.r.t. x, NHWC");
 }
