@@ -58,10 +58,12 @@ reproduce-beyond: install
 	$(RUN) report --results $(PAPER)
 
 # The same pipeline on experiments/quick.toml (the paper's first 4 tests), into results/quick/.
-# SEEDS=N trains seeds 0..N-1 (5, the paper's, by default; fewer where a CPU is slow: README).
-SEEDS ?= 5
+# SEEDS=N trains seeds 0..N-1; without it, as many as fit 30 minutes on this CPU's engine
+# (dqnrobot/experiment/quick_seeds.py: 5 where the bf16 engine runs, 1 elsewhere; README).
+SEEDS ?=
 reproduce-quick: install
-	$(RUN) run $(METHODS) --seeds $(SEEDS) --protocol quick --out results/quick
+	seeds="$(SEEDS)"; [ -n "$$seeds" ] || seeds=$$($(BIN)/python -m dqnrobot.experiment.quick_seeds) \
+	  && $(RUN) run $(METHODS) --seeds $$seeds --protocol quick --out results/quick
 	for m in $(METHODS); do $(RUN) evaluate $$m --track figure8 --results results/quick || exit 1; done
 	$(RUN) evaluate method-d --track concave --results results/quick
 	$(RUN) plot --results results/quick

@@ -89,3 +89,28 @@ def test_auto_keeps_the_precision_a_run_began_with(tmp_path: Path) -> None:
     with pytest.raises(DqnRobotError, match=rf"precision \('{other}' -> '{forced}'\)"):
         run_methods(["method-b"], [0], out=tmp_path, overrides=[*TINY, f"precision={forced!r}"])
     assert {p.name: p.read_bytes() for p in rdir.iterdir() if p.is_file()} == before
+
+
+def test_the_quick_runs_seeds_follow_the_engine_this_cpu_runs(monkeypatch) -> None:
+    import subprocess
+    import sys
+
+    from dqnrobot.experiment import quick_seeds
+
+    here = select.resolve_precision("auto").precision
+    seeds, why = quick_seeds.quick_seeds()
+    assert seeds == (5 if here == "bf16" else 1) and here in why
+    # what the Makefile reads: the number alone on standard output, the reason on standard error
+    done = subprocess.run(
+        [sys.executable, "-m", "dqnrobot.experiment.quick_seeds"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert done.stdout == f"{seeds}\n" and why in done.stderr
+    # and on the other kind of CPU, the other number
+    other = "fp32-fast" if here == "bf16" else "bf16"
+    monkeypatch.setattr(
+        quick_seeds, "resolve_precision", lambda *a: select.Resolution(other, "auto", "a test")
+    )
+    assert quick_seeds.quick_seeds()[0] == (1 if other == "fp32-fast" else 5)

@@ -1,0 +1,39 @@
+"""How many seeds per method ``make reproduce-quick`` trains when ``SEEDS`` is not given: as many
+as fit its 30-minute budget on the engine this CPU runs (README's timings table).
+
+    the bf16 engine (AMX-BF16)   5, the paper's: 20 runs in 21 min 57 s on a 2-core Xeon
+    the fp32 engine (elsewhere)  1: 4 runs in ~30 min on a 2-core AMD EPYC (AVX2), where an
+                                 update takes ~31 ms against ~4 ms on AMX; 5 seeds would take
+                                 ~2.5 h there
+
+``python -m dqnrobot.experiment.quick_seeds`` prints the number (the Makefile reads it) and, on
+standard error, one line saying why.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from dqnrobot.agent.engine.select import resolve_precision
+
+#: Seeds per method where the bf16 engine runs natively (the paper's five).
+ON_NATIVE_BF16 = 5
+#: Seeds per method on every other CPU.
+ELSEWHERE = 1
+
+
+def quick_seeds() -> tuple[int, str]:
+    """(seeds per method, why) for ``make reproduce-quick`` on this machine."""
+    resolution = resolve_precision("auto", "cpu")
+    if resolution.precision == "bf16":
+        return ON_NATIVE_BF16, f"the bf16 engine runs here ({resolution.why}): the paper's 5 seeds"
+    return ELSEWHERE, (
+        f"the {resolution.precision} engine runs here ({resolution.why}): {ELSEWHERE} seed per "
+        "method fits the quick run's 30 minutes; SEEDS=5 for the paper's five"
+    )
+
+
+if __name__ == "__main__":
+    seeds, why = quick_seeds()
+    print(f"reproduce-quick: {seeds} seed(s) per method: {why}", file=sys.stderr)
+    print(seeds)
