@@ -229,8 +229,8 @@ def pooled_grads_outside_bound(
     gradient per batch element over its windows, then over the batch elements, so d <= Ho * Wo +
     B (csrc/pooled_grads.cpp). The exact sums are float64 convolution gradients of the same
     float32 numbers (2^-53 from exact). Measured: a wrong window code misses by far more than
-    this bound, and so does one window left out of the first layer's 7,392 at batch 32
-    (tests/test_kernels.py)."""
+    this bound, and so does leaving out the window with one filter's largest gradient among
+    the first layer's 7,392 at batch 32 (tests/test_kernels.py)."""
     ext = kernels.module()
     o, _, kh, kw = weight.shape
     h, w = x.shape[2] - kh + 1, x.shape[3] - kw + 1

@@ -112,11 +112,12 @@ def pooled_conv_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor)
         and x.is_contiguous(memory_format=_CL)
         and weight.is_contiguous(memory_format=_CL)
         and checks.ok("pool_relu", "pooled_grads")
+        and torch.is_grad_enabled()
+        and (x.requires_grad or weight.requires_grad)
     ):
-        if not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)):
-            # no backward to come (Q-values, target values): no argmax to write either
-            return kernels.module().pool_relu_fwd(F.conv2d(x, weight, bias), False)[0]
         return _PooledConvLayer.apply(x, weight, bias)
+    # no backward through x or weight to come (Q-values, target values): pool_relu writes no
+    # argmax then, and the forward is the same operators either way
     return pool_relu(F.conv2d(x, weight, bias))
 
 
