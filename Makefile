@@ -18,8 +18,12 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/pip install --quiet -e '.[dev,ray]'
 	touch $(STAMP)
 
+# Two workers (pytest-xdist), one per core of the 2-core machines the project is tested on; each
+# test module is one unit of work, the slow ones handed out first (tests/conftest.py).
+# TEST_WORKERS=0 runs the suite in this one process.
+TEST_WORKERS ?= 2
 test: install
-	$(BIN)/pytest
+	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 # ruff (style, imports, complexity: pyproject.toml's [tool.ruff]), then mypy over dqnrobot/
 # ([tool.mypy]; its cache is .mypy_cache/, so a second run checks only what changed).

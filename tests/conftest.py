@@ -1,7 +1,13 @@
 """Shared test set-up.
 
 The slowest tests carry the ``slow`` marker (pyproject.toml): ``pytest`` runs them, ``pytest -m
-"not slow"`` skips them."""
+"not slow"`` skips them.
+
+``make test`` runs the suite on two workers (pytest-xdist, ``--dist loadgroup``): each module is
+one unit of work (its module-scoped fixtures are then built once), the tests that start Ray
+(marker ``ray``) are one unit of their own, so that two Ray clusters never run side by side,
+and the units holding a slow test are handed out first, so that the longest unit (the soak) does
+not start last. Plain ``pytest`` runs in one process, in the same order."""
 
 from __future__ import annotations
 
@@ -10,6 +16,21 @@ from collections.abc import Iterator
 
 import pytest
 import torch
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Group the tests into xdist's units of work and hand out the slow ones first (above)."""
+    for item in items:
+        group = "ray" if item.get_closest_marker("ray") else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
+    slow_units = {_unit(item) for item in items if item.get_closest_marker("slow") is not None}
+    # sort is stable: within the slow units and the others, collection order is kept
+    items.sort(key=lambda item: _unit(item) not in slow_units)
+
+
+def _unit(item: pytest.Item) -> str:
+    marker = item.get_closest_marker("xdist_group")
+    return str(marker.args[0]) if marker is not None else item.nodeid
 
 
 @pytest.fixture(autouse=True, scope="session")

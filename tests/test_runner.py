@@ -85,6 +85,7 @@ def test_unknown_backend_and_an_address_without_ray_are_refused(tmp_path: Path) 
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.ray
 def test_the_ray_backend_gives_the_same_results_as_local_processes(tmp_path: Path) -> None:
     """Each (method, seed) is a Ray task; its files come back to the driver and are written here."""
     pytest.importorskip("ray")

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 
 from dqnrobot.agent.engine import kernels, switches
 from dqnrobot.agent.engine.cpuinfo import cpu_features
+from dqnrobot.agent.engine.rmsprop import FlatRMSprop
 
 #: False: the AMX kernels are not used even where the CPU has AMX-BF16 (``DQNROBOT_AMX=0``).
 AMX_ENABLED = switches.on("DQNROBOT_AMX")
@@ -281,19 +282,20 @@ def _check_pooled_grads() -> str:
 
 
 def _check_rmsprop() -> str:
-    """torch's RMSprop and the kernel side by side on awkward data (wide magnitudes, exact
-    zeros, tiny and huge averages) for a few steps."""
+    """RMSProp's operators (FlatRMSprop: torch.optim.RMSprop's, tests/test_rmsprop.py) and the
+    kernel side by side on awkward data (wide magnitudes, exact zeros, tiny and huge averages)
+    for a few steps."""
     ext = kernels.module()
     g = torch.Generator().manual_seed(0)
     n = 10_001  # not a multiple of 16: the tail path too
     param = torch.randn(n, generator=g)
-    opt = torch.optim.RMSprop([param.requires_grad_(True)], lr=0.00025, alpha=0.95, eps=0.01)
+    opt = FlatRMSprop(param, lr=0.00025, alpha=0.95, eps=0.01)
     for step in range(3):
         grad = torch.randn(n, generator=g) * torch.logspace(-12, 6, n)
         grad[100:200] = 0.0
         param.grad = grad
         if step == 0:
-            opt.step()  # torch creates its state; copy it, with awkward averages
+            opt.step()  # the first step makes the state; copy it, with awkward averages
             opt.state[param]["square_avg"].mul_(torch.logspace(-30, 20, n))[:100] = 0.0
             mine_p, mine_s = param.detach().clone(), opt.state[param]["square_avg"].clone()
             continue
@@ -305,15 +307,15 @@ def _check_rmsprop() -> str:
 
 
 def _check_rmsprop_bf16_grads() -> str:
-    """The one pass from bf16 gradients against .grad = 0 + g, torch's step, and .to(bf16), over
-    parameters shaped and laid out like the network's."""
+    """The one pass from bf16 gradients against .grad = 0 + g, RMSProp's operators' step
+    (FlatRMSprop) and .to(bf16), over parameters shaped and laid out like the network's."""
     ext = kernels.module()
     shapes = [(32, 2, 8, 8), (32,), (32, 32, 8, 8), (32,), (256, 448), (256,), (4, 256), (4,)]
     total = sum(torch.Size(s).numel() for s in shapes)
     g = torch.Generator().manual_seed(1)
     torch_p = torch.randn(total, generator=g) * 0.05
     mine_p, mine_g = torch_p.clone(), torch.zeros(total)
-    opt = torch.optim.RMSprop([torch_p.requires_grad_(True)], lr=0.00025, alpha=0.95, eps=0.01)
+    opt = FlatRMSprop(torch_p, lr=0.00025, alpha=0.95, eps=0.01)
     torch_p.grad = torch.zeros(total)
     opt.step()  # creates the state
     mine_s = opt.state[torch_p]["square_avg"].clone()

@@ -44,6 +44,7 @@ from torch import nn
 from dqnrobot.agent.engine import checks, kernels, ops, switches
 from dqnrobot.agent.engine.allocator import keep_freed_memory
 from dqnrobot.agent.engine.kernels import SCALE
+from dqnrobot.agent.engine.rmsprop import FlatRMSprop
 from dqnrobot.errors import DqnRobotError
 
 _CL = torch.channels_last
@@ -81,7 +82,8 @@ class CpuEngine:
         by_hand: whether the update's gradients and the online forward are written out.
         cache: the ``TargetValueCache``, or None.
         flat: the ``FlatParameters`` of the online network.
-        optimizer: ``torch.optim.RMSprop`` over ``flat.data``.
+        optimizer: the ``FlatRMSprop`` over ``flat.data`` (torch.optim.RMSprop's numbers and
+            state, without importing torch's compiler stack: engine/rmsprop.py).
     """
 
     def __init__(
@@ -102,8 +104,8 @@ class CpuEngine:
         self.online = online.to(memory_format=_CL)  # type: ignore[call-overload]
         self.target = target.to(memory_format=_CL)  # type: ignore[call-overload]
         self.flat = FlatParameters(self.online)
-        self.optimizer = torch.optim.RMSprop(
-            [self.flat.data],
+        self.optimizer = FlatRMSprop(
+            self.flat.data,
             lr=config.learning_rate,
             alpha=config.rmsprop_alpha,
             eps=config.rmsprop_eps,
@@ -215,8 +217,9 @@ class CpuEngine:
         return self._target_bf16
 
     def _one_pass(self, check: str) -> bool:
-        # torch's step made the state (the first step is always torch's), the kernel matched,
-        # and the step is the plain RMSProp the kernels compute (no momentum, not centred)
+        # the operators' step made the state (the first step is always theirs), the kernel
+        # matched, and the step is the plain RMSProp the kernels compute (no momentum, not
+        # centred)
         group = self.optimizer.param_groups[0]
         return (
             not (group["momentum"] or group["centered"])

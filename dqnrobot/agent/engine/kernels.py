@@ -1,7 +1,7 @@
 """The CPU engine's C++ kernels (``csrc/``): their build and the loaded extension.
 
 The kernels are compiled with ``torch.utils.cpp_extension`` the first time a process needs them
-(~40 s, then cached by torch under ``TORCH_EXTENSIONS_DIR``, by default
+(about a minute on 2 cores, then cached by torch under ``TORCH_EXTENSIONS_DIR``, by default
 ``~/.cache/torch_extensions``), under a name that carries the CPU's instruction sets, the
 sources' digest and the torch version. Where that cannot happen (no C++ compiler, or
 ``DQNROBOT_KERNELS=0``) the PyTorch operators run instead, with one warning when a build failed.
@@ -91,8 +91,9 @@ def build_name() -> str:
     shows for it too), the torch version (the kernels link against torch's ABI, and their
     bits are checked against its operators) and where that torch is installed: the build file
     names the installation's include folders, so two venvs of the same torch sharing one build
-    folder would each rewrite the other's, and ninja would then rebuild (~40 s) in every process
-    of the other venv (seen: a checkout's test run and a study run from another checkout)."""
+    folder would each rewrite the other's, and ninja would then rebuild (about a minute) in every
+    process of the other venv (seen: a checkout's test run and a study run from another
+    checkout)."""
     flags = platform.machine()
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -120,7 +121,8 @@ def _ensure_ninja_on_path() -> None:
 
 
 def _say_if_building(name: str) -> None:
-    # The first build takes ~40 s with nothing on screen (a progress bar would sit at 0): say why.
+    # The first build takes about a minute with nothing on screen (a progress bar would sit at 0):
+    # say why.
     try:
         from torch.utils.cpp_extension import _get_build_directory
 
@@ -129,7 +131,7 @@ def _say_if_building(name: str) -> None:
         return
     if not built:
         print(
-            "dqnrobot: compiling the fast path's CPU kernels (once per machine, ~40 s) ...",
+            "dqnrobot: compiling the fast path's CPU kernels (once per machine, about a minute)...",
             file=sys.stderr,
             flush=True,
         )

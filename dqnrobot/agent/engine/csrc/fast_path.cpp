@@ -27,7 +27,10 @@
 //
 // 7. pooled_conv_grads (pooled_grads.cpp): a conv + pool + ReLU layer's float32 gradients, taken
 //    only where the pool and the ReLU let the gradient through (the fp32 engine, any ISA).
-#include <torch/extension.h>
+// torch/types.h and torch/python.h (the tensor type casters), not torch/extension.h: that adds
+// the whole C++ frontend and doubles the compile time of the first build
+#include <torch/python.h>
+#include <torch/types.h>
 #include <cstdint>
 #include <cstring>
 #include <vector>

@@ -27,7 +27,7 @@
 // 0..41 and rows 0..21 are pooled (column 42 and row 22 fall off the floor pool, as in max_pool2d).
 // A block is pooled one row per ky step of the next block, so that the pooling runs while the
 // tile unit multiplies (accumulators double-buffered in 2 x 4 KB).
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h, a third of its compile time: fast_path.cpp binds
 
 #include <cmath>
 #include <cstdint>

@@ -17,7 +17,7 @@
 // chunks, or the bias as the accumulators' start value each differ in a few elements per thousand
 // tests. Tested bit for bit in tests/test_kernels.py (every shape the network uses, batch 1 to 128,
 // odd shapes, ReLU-sparse operands).
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h, a third of its compile time: fast_path.cpp binds
 
 #include <algorithm>
 #include <cstdint>

@@ -21,7 +21,7 @@
 //   grad    (B, Ho, Wo, O)      the gradient of the pooled, ReLU'd output, Ho = (H - K + 1) / 2
 //   argmax  (B, Ho, Wo, O)      pool_relu_fwd's code: 0..3 the window's (dy, dx) = (k / 2, k % 2)
 //                               that took the maximum, 4 the ReLU cut it (no gradient)
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h, a third of its compile time: fast_path.cpp binds
 #include <algorithm>
 #include <cstdint>
 #include <vector>

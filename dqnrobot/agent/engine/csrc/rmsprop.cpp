@@ -17,7 +17,7 @@
 //   addcdiv_  : p  = p + round(round(s_f * g) / a)    (s_f = float(-lr); IEEE div, no FMA)
 // Everything is written with explicit intrinsics, so no compiler contraction changes an operation.
 // vmsSqrt is a weak symbol: a torch without MKL leaves it null and rmsprop_ready() false.
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h, a third of its compile time: fast_path.cpp binds
 #include <algorithm>
 #include <cmath>
 #include <cstring>

@@ -27,7 +27,7 @@
 // q0 .. q0 + 15 are 16 consecutive positions, q0 + (7 - ky) * 21 + (7 - kx): one tile load, no
 // im2col. Five images share each weight tile (B, from L2): accumulators tmm0..4, A in tmm5/6, B in
 // tmm7; one 16-channel half of dX at a time.
-#include <torch/extension.h>
+#include <torch/types.h>  // not torch/extension.h, a third of its compile time: fast_path.cpp binds
 
 #include <algorithm>
 #include <cmath>
