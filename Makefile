@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml Makefile
 # TEST_WORKERS=0 runs the suite in this one process.
 TEST_WORKERS ?= 2
 test: install
-	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
+	$(BIN)/pytest -n $(TEST_WORKERS)
 
 # ruff (style, imports, complexity: pyproject.toml's [tool.ruff]), then mypy over dqnrobot/
 # ([tool.mypy]; its cache is .mypy_cache/, so a second run checks only what changed).

@@ -52,7 +52,7 @@ THREE_TESTS = tiny(num_tests=3)
 #: 3 tests 50 steps apart: 350 steps and 150 minibatch updates; the probe off, as it has tests
 #: of its own (test_probe.py) and would only cost time (test_loop.py).
 THREE_TESTS_NO_PROBE = tiny(num_tests=3, probe_starts=False)
-#: 2 tests, the probe off (test_runner.py).
+#: 2 tests, the probe off (test_runner.py, test_ray_backend.py).
 TWO_TESTS_NO_PROBE = tiny(num_tests=2, probe_starts=False)
 #: 1 test, the probe off (test_precision.py).
 ONE_TEST_NO_PROBE = tiny(num_tests=1, probe_starts=False)

@@ -38,7 +38,7 @@ pytest.importorskip("ray")
 psutil = pytest.importorskip("psutil")  # ray brings it along
 from ray_listeners import beyond_loopback, listeners  # noqa: E402 (it needs psutil)
 
-pytestmark = [pytest.mark.slow, pytest.mark.ray]
+pytestmark = pytest.mark.slow
 
 SETS = as_sets(THREE_TESTS)
 HOST = Path(__file__).with_name("ray_cluster_host.py")

@@ -13,8 +13,6 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.ray  # every test here is about Ray's listeners
-
 pytest.importorskip("ray")  # ray brings psutil along (its thirdparty_files)
 psutil = pytest.importorskip("psutil")
 

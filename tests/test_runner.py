@@ -85,25 +85,6 @@ def test_unknown_backend_and_an_address_without_ray_are_refused(tmp_path: Path) 
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.ray
-def test_the_ray_backend_gives_the_same_results_as_local_processes(tmp_path: Path) -> None:
-    """Each (method, seed) is a Ray task; its files come back to the driver and are written here."""
-    pytest.importorskip("ray")
-    run_methods(["method-d"], [0, 1], out=tmp_path / "local", overrides=TINY, progress=False)
-    run_methods(
-        ["method-d"], [0, 1], out=tmp_path / "ray", overrides=TINY, backend="ray", progress=False
-    )
-    for seed in (0, 1):
-        local, remote = (layout.run_dir(tmp_path / k, "method-d", seed) for k in ("local", "ray"))
-        assert layout.is_done(remote)
-        assert sorted(p.name for p in remote.iterdir()) == sorted(p.name for p in local.iterdir())
-        assert evals_rows(remote) == evals_rows(local)
-        assert not layout.lock_path(remote).exists()
-    assert evals_rows(layout.run_dir(tmp_path / "ray", "method-d", 0)) != evals_rows(
-        layout.run_dir(tmp_path / "ray", "method-d", 1)
-    )
-
-
 def test_several_methods_share_one_pool_and_are_checked_before_anything_is_written(
     tmp_path: Path,
 ) -> None:

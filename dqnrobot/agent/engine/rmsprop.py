@@ -150,4 +150,5 @@ class FlatRMSprop:
                 )
             state[key] = value if key == "step" else value.to(dtype=p.dtype, device=p.device)
         self.state = defaultdict(dict, {p: state} if state else {})
-        self.param_groups = [{**groups[0], "params": [p]}]
+        # the saved values, as torch restores them; a key an older torch did not save keeps ours
+        self.param_groups = [{**self.param_groups[0], **groups[0], "params": [p]}]
