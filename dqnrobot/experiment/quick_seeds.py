@@ -2,9 +2,11 @@
 as fit its 30-minute budget on the engine this CPU runs (README's timings table).
 
     the bf16 engine (AMX-BF16)   5, the paper's: 20 runs in 21 min 57 s on a 2-core Xeon
-    the fp32 engine (elsewhere)  1: 4 runs in 24 min 37 s on a 2-core AMD EPYC (AVX2), where
-                                 an update takes ~31 ms against ~4 ms on AMX; 5 seeds would
-                                 take ~2 h there (20 runs of ~12 min, two at a time)
+    the fp32 engine (elsewhere)  1: 4 runs in 17 min 26 s on a 2-core AMD EPYC (AVX2), from a
+                                 fresh clone (its install and the kernels' build included),
+                                 where an update takes ~31 ms against ~4 ms on AMX; 5 seeds
+                                 would take ~1 h 20 min there (20 runs of 6-8 min, two at a
+                                 time)
 
 ``python -m dqnrobot.experiment.quick_seeds`` prints the number (the Makefile reads it) and, on
 standard error, one line saying why.
