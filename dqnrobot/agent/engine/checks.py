@@ -313,28 +313,28 @@ def _check_rmsprop_bf16_grads() -> str:
     shapes = [(32, 2, 8, 8), (32,), (32, 32, 8, 8), (32,), (256, 448), (256,), (4, 256), (4,)]
     total = sum(torch.Size(s).numel() for s in shapes)
     g = torch.Generator().manual_seed(1)
-    torch_p = torch.randn(total, generator=g) * 0.05
-    mine_p, mine_g = torch_p.clone(), torch.zeros(total)
-    opt = FlatRMSprop(torch_p, lr=0.00025, alpha=0.95, eps=0.01)
-    torch_p.grad = torch.zeros(total)
+    ref_p = torch.randn(total, generator=g) * 0.05
+    mine_p, mine_g = ref_p.clone(), torch.zeros(total)
+    opt = FlatRMSprop(ref_p, lr=0.00025, alpha=0.95, eps=0.01)
+    ref_p.grad = torch.zeros(total)
     opt.step()  # creates the state
-    mine_s = opt.state[torch_p]["square_avg"].clone()
+    mine_s = opt.state[ref_p]["square_avg"].clone()
     bf16 = torch.empty(total, dtype=torch.bfloat16)
     for seed in range(2):
         grads = [_bf16(s, 10.0 ** (seed - 3), 10 + seed, cl=len(s) == 4) for s in shapes]
         grads[1][:7] = -0.0  # AccumulateGrad's 0 + g makes these +0
-        torch_p.grad.zero_()
+        ref_p.grad.zero_()
         offset = 0
         for gi in grads:
-            torch_p.grad.as_strided(gi.size(), gi.stride(), offset).add_(gi)
+            ref_p.grad.as_strided(gi.size(), gi.stride(), offset).add_(gi)
             offset += gi.numel()
         opt.step()
         ext.rmsprop_step_bf16_grads(mine_p, mine_g, mine_s, grads, bf16, 0.00025, 0.95, 0.01)
     return _diff(
-        param=(mine_p, torch_p.detach()),
-        grad=(mine_g, torch_p.grad),
-        square_avg=(mine_s, opt.state[torch_p]["square_avg"]),
-        bf16_copy=(bf16, torch_p.detach().bfloat16()),
+        param=(mine_p, ref_p.detach()),
+        grad=(mine_g, ref_p.grad),
+        square_avg=(mine_s, opt.state[ref_p]["square_avg"]),
+        bf16_copy=(bf16, ref_p.detach().bfloat16()),
     )
 
 

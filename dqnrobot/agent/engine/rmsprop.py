@@ -57,7 +57,6 @@ class FlatRMSprop:
         for name, value in (("lr", lr), ("alpha", alpha), ("eps", eps), ("momentum", momentum)):
             if not value >= 0.0:
                 raise DqnRobotError(f"RMSProp's {name} must be >= 0, got {value}")
-        self.param = param
         # torch's keys in torch's order, so that state_dict() is what torch.optim would write
         self.param_groups: list[dict[str, Any]] = [
             {
@@ -75,6 +74,11 @@ class FlatRMSprop:
             }
         ]
         self.state: defaultdict[torch.Tensor, dict[str, torch.Tensor]] = defaultdict(dict)
+
+    @property
+    def param(self) -> torch.Tensor:
+        """The one parameter tensor (the group's only ``params`` entry)."""
+        return self.param_groups[0]["params"][0]
 
     @torch.no_grad()
     def step(self) -> None:
