@@ -26,11 +26,15 @@ import typer.main
 from dqnrobot.analysis import claims, stats
 from dqnrobot.analysis.results import load_evals, require_runs
 from dqnrobot.cli import app
+from dqnrobot.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 REPORT = REPO / "results/paper/REPORT.md"
 STUDIES = REPO / "results/studies"
+#: The quick protocol's reference runs: bf16 (AMX) beside the paper's, fp32-fast (AVX2) below.
+REFERENCE = REPO / "results/reference"
+REFERENCE_FP32 = REFERENCE / "fp32-fast"
 PAPER_METHODS = ("method-a", "method-b", "method-c", "method-d")
 
 DOCS = [
@@ -39,7 +43,12 @@ DOCS = [
     *sorted((REPO / "docs/choices").glob("*.md")),
 ]
 #: Files whose quoted intervals must come from a report (the docs and the studies' prose).
-QUOTING = [*DOCS, STUDIES / "README.md", *sorted(STUDIES.glob("*/README.md"))]
+QUOTING = [
+    *DOCS,
+    STUDIES / "README.md",
+    *sorted(STUDIES.glob("*/README.md")),
+    REFERENCE / "README.md",
+]
 
 
 # --- numbers as the reports and the prose print them ---------------------------------------------
@@ -72,10 +81,10 @@ def _cells(line: str) -> list[str]:
 
 
 @cache
-def _report_summary() -> dict[str, dict[str, str]]:
-    """REPORT.md's summary table, by claim, plus each claim's one-start line ("the paper's
+def _report_summary(report: Path = REPORT) -> dict[str, dict[str, str]]:
+    """A REPORT.md's summary table, by claim, plus each claim's one-start line ("the paper's
     measure ... : E (95 % CI [L, H], P = p) -> verdict")."""
-    text = REPORT.read_text()
+    text = report.read_text()
     summary = text.split("\n## Summary\n", 1)[1].split("\n## ", 1)[0]
     detail = text.split("\n## Claims in detail\n", 1)[1].split("\n## ", 1)[0]
     rows: dict[str, dict[str, str]] = {}
@@ -114,7 +123,8 @@ def _c4_without_c_seed_0() -> stats.Comparison:
 def _printed_triples() -> list[tuple[str, str, str]]:
     """Every "E [L, H]" that REPORT.md and the STUDY.md files print, and the one computed here."""
     out: list[tuple[str, str, str]] = []
-    for path in [REPORT, *sorted(STUDIES.glob("*/STUDY.md"))]:
+    reports = [REPORT, REFERENCE / "REPORT.md", REFERENCE_FP32 / "REPORT.md"]
+    for path in [*reports, *sorted(STUDIES.glob("*/STUDY.md"))]:
         text = path.read_text()
         out += TRIPLE.findall(text)
         # The detail lines print "estimate E, 95 % CI [L, H]" and "E (95 % CI [L, H]".
@@ -122,6 +132,8 @@ def _printed_triples() -> list[tuple[str, str, str]]:
         out += re.findall(rf"mean ({NUM}) \(95 % CI \[({NUM}), ({NUM})\]", text)
     c = _c4_without_c_seed_0()
     out.append(tuple(f"{v:.1f}" for v in (c.estimate, *c.ci)))
+    for e in _engine_effect().values():
+        out.append(tuple(f"{v:.1f}" for v in (e.estimate, *e.ci)))
     return out
 
 
@@ -167,6 +179,72 @@ def test_the_c4_reading_without_cs_seed_0_is_what_the_readme_says() -> None:
     quoted = f"+{c.estimate:.1f} [{c.ci[0]:.1f}, {c.ci[1]:.1f}], {c.n_x} vs {c.n_y} seeds"
     assert quoted in _flat(README)
     assert stats.equivalence_verdict(c, 300.0) == "inconclusive"
+
+
+# --- the quick protocol on both engines (results/reference/README.md) ----------------------------
+
+
+def _marked_table(path: Path, marker: str) -> dict[str, list[str]]:
+    """The rows of the table after the line ``<!-- {marker}: ... -->``, by their first cell."""
+    lines = path.read_text().splitlines()
+    start = next(i for i, s in enumerate(lines) if s.startswith(f"<!-- {marker}:"))
+    rows = {}
+    for line in lines[start + 1 :]:
+        if not line.startswith("|"):
+            break
+        c = _cells(line)
+        rows[c[0]] = c
+    return rows
+
+
+def test_the_engines_table_is_both_references_summaries() -> None:
+    table = _marked_table(REFERENCE / "README.md", "engines")
+    claims_quoted = {k: v for k, v in table.items() if re.fullmatch(r"C\d", k)}
+    assert set(claims_quoted) == {f"C{i}" for i in range(1, 8)}
+    for name, cells in claims_quoted.items():
+        for report, quoted, verdict in (
+            (REFERENCE / "REPORT.md", cells[1], cells[2]),
+            (REFERENCE_FP32 / "REPORT.md", cells[3], cells[4]),
+        ):
+            want = _report_summary(report)[name]
+            m = re.fullmatch(rf"({NUM}) \[({NUM}), ({NUM})\]", quoted)
+            assert m, f"{name}: {quoted!r} is not 'estimate [low, high]'"
+            assert _same_triple(m.groups(), (want["est"], want["lo"], want["hi"])), (name, quoted)
+            assert verdict == want["verdict"], (name, report)
+
+
+@cache
+def _engine_effect() -> dict[str, stats.Comparison]:
+    """Per method: fp32-fast against bf16 over seeds, on the probe's mean reward over the quick
+    protocol's tests (bf16: results/paper's runs cut after those tests, which are the bf16
+    reference runs bit for bit, tests/test_published_results.py; fp32-fast: the runs of
+    results/reference/fp32-fast), by the report's own functions."""
+    window = (1, load_config("method-d", "quick").num_tests)
+    scores = {}
+    for engine, folder in (("bf16", REPO / "results/paper"), ("fp32-fast", REFERENCE_FP32)):
+        runs = [r for r in require_runs(folder) if r.method in PAPER_METHODS]
+        scores[engine], measure = claims.scores_per_test(runs, load_evals(runs))
+        assert measure == "probe", folder
+    out = {}
+    for method in PAPER_METHODS:
+        bf16, fp32 = (claims.per_seed(scores[e], method, window=window) for e in scores)
+        assert len(bf16) == len(fp32) == 5, method
+        out[method] = stats.compare(fp32, bf16)
+    return out
+
+
+def test_the_engine_effect_is_computed_from_the_runs_probe_files() -> None:
+    table = _marked_table(REFERENCE / "README.md", "engine effect")
+    quoted = {k: v for k, v in table.items() if k.startswith("(")}
+    assert set(quoted) == {f"({m[-1]})" for m in PAPER_METHODS}
+    for method, c in _engine_effect().items():
+        cells = quoted[f"({method[-1]})"]
+        assert cells[1:5] == [
+            claims.fmt(c.mean_y),
+            claims.fmt(c.mean_x),
+            f"{claims.fmt(c.estimate)} {claims.fmt_ci(c.ci)}",
+            f"{c.p_improvement:.2f}",
+        ], method
 
 
 @pytest.mark.parametrize("doc", QUOTING, ids=lambda p: str(p.relative_to(REPO)))

@@ -127,6 +127,8 @@ def test_all_published_results_fit_80_mb() -> None:
 
 
 REFERENCE = Path("results/reference")
+#: The same quick runs on a CPU without AMX, where "auto" resolves to the fp32-fast engine.
+REFERENCE_FP32 = REFERENCE / "fp32-fast"
 
 
 def _evals_without_wall_time(path: Path, tests: int | None = None) -> list[list[str]]:
@@ -156,3 +158,27 @@ def test_the_quick_reference_is_the_paper_protocols_first_tests() -> None:
         ours = _evals_without_wall_time(quick)
         assert len(ours) == 1 + tests, rel  # the header and one row per test
         assert ours == _evals_without_wall_time(REPO / PAPER / rel, tests=tests), rel
+
+
+def _without_precision(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k != "precision"}
+
+
+def test_the_fp32_fast_reference_is_the_same_runs_on_the_other_engine() -> None:
+    """results/reference/fp32-fast holds the runs of results/reference (method, seed, protocol,
+    every key of the config) trained where ``precision = "auto"`` resolved to fp32-fast, not
+    bf16: the one difference between the two, which results/reference/README.md compares."""
+    tests = load_config("method-d", "quick").num_tests
+    runs = sorted((REPO / REFERENCE_FP32).glob("method-*/seed-*/config.json"))
+    assert len(runs) == 20, [str(p) for p in runs]  # methods (a)-(d) x seeds 0-4
+    for path in runs:
+        rel = path.relative_to(REPO / REFERENCE_FP32)
+        ours, bf16 = (json.loads(p.read_text()) for p in (path, REPO / REFERENCE / rel))
+        assert ours["engine"]["precision"] == ours["config"]["precision"] == "fp32-fast", rel
+        assert bf16["engine"]["precision"] == bf16["config"]["precision"] == "bf16", rel
+        assert ours["engine"]["requested"] == bf16["engine"]["requested"] == "auto", rel
+        assert _without_precision(ours["config"]) == _without_precision(bf16["config"]), rel
+        keys = ("method", "seed", "protocol", "version")
+        assert [ours[k] for k in keys] == [bf16[k] for k in keys], rel
+        assert len(_evals_without_wall_time(path.parent / "evals.csv")) == 1 + tests, rel
+        assert (path.parent / "probe.csv.xz").is_file(), rel

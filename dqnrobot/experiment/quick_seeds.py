@@ -2,10 +2,10 @@
 as fit its 30-minute budget on the engine this CPU runs (README's timings table).
 
     the bf16 engine (AMX-BF16)   5, the paper's: 20 runs in 21 min 57 s on a 2-core Xeon
-    the fp32 engine (elsewhere)  1: 4 runs in 17 min 26 s on a 2-core AMD EPYC (AVX2), from a
+    the fp32 engine (elsewhere)  1: 4 runs in 15 min 58 s on a 2-core AMD EPYC (AVX2), from a
                                  fresh clone (its install and the kernels' build included),
-                                 where an update takes ~31 ms against ~4 ms on AMX; 5 seeds
-                                 would take ~1 h 20 min there (20 runs of 6-8 min, two at a
+                                 where an update takes ~20 ms against ~4 ms on AMX; seeds 1-4
+                                 took 56 min 18 s more there (16 runs of 6.3-6.9 min, two at a
                                  time)
 
 ``python -m dqnrobot.experiment.quick_seeds`` prints the number (the Makefile reads it) and, on
