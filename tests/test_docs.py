@@ -6,6 +6,8 @@
 - Every "estimate [low, high]" quoted in the README, ``docs/`` or the studies' READMEs is one that
   REPORT.md or a STUDY.md prints (or one this file computes with the report's own functions), at
   the README's rounding.
+- results/reference/README.md's two tables: each claim's row of both quick references' REPORT.md
+  (bf16, fp32-fast), and the engine effect, recomputed from the runs' probe files.
 - The few other numbers the prose quotes from the results files (the collapsed (c) seed 0, the
   era study's reuse test by test, the wall time, the runs the era study shares with the paper's
   protocol) are recomputed from the committed files.
@@ -121,7 +123,8 @@ def _c4_without_c_seed_0() -> stats.Comparison:
 
 @cache
 def _printed_triples() -> list[tuple[str, str, str]]:
-    """Every "E [L, H]" that REPORT.md and the STUDY.md files print, and the one computed here."""
+    """Every "E [L, H]" that the REPORT.md files (the paper's, both quick references') and the
+    STUDY.md files print, and the ones computed here."""
     out: list[tuple[str, str, str]] = []
     reports = [REPORT, REFERENCE / "REPORT.md", REFERENCE_FP32 / "REPORT.md"]
     for path in [*reports, *sorted(STUDIES.glob("*/STUDY.md"))]:
@@ -213,21 +216,24 @@ def test_the_engines_table_is_both_references_summaries() -> None:
             assert verdict == want["verdict"], (name, report)
 
 
+ENGINES = ("bf16", "fp32-fast")
+
+
 @cache
 def _engine_effect() -> dict[str, stats.Comparison]:
     """Per method: fp32-fast against bf16 over seeds, on the probe's mean reward over the quick
-    protocol's tests (bf16: results/paper's runs cut after those tests, which are the bf16
-    reference runs bit for bit, tests/test_published_results.py; fp32-fast: the runs of
+    protocol's tests (bf16: results/paper's runs cut after those tests, whose first tests the
+    bf16 quick reference runs are, tests/test_published_results.py; fp32-fast: the runs of
     results/reference/fp32-fast), by the report's own functions."""
     window = (1, load_config("method-d", "quick").num_tests)
     scores = {}
-    for engine, folder in (("bf16", REPO / "results/paper"), ("fp32-fast", REFERENCE_FP32)):
+    for engine, folder in zip(ENGINES, (REPO / "results/paper", REFERENCE_FP32), strict=True):
         runs = [r for r in require_runs(folder) if r.method in PAPER_METHODS]
         scores[engine], measure = claims.scores_per_test(runs, load_evals(runs))
         assert measure == "probe", folder
     out = {}
     for method in PAPER_METHODS:
-        bf16, fp32 = (claims.per_seed(scores[e], method, window=window) for e in scores)
+        bf16, fp32 = (claims.per_seed(scores[e], method, window=window) for e in ENGINES)
         assert len(bf16) == len(fp32) == 5, method
         out[method] = stats.compare(fp32, bf16)
     return out
