@@ -143,17 +143,29 @@ def _printed_triples() -> list[tuple[str, str, str]]:
 # --- the README's verdict table ------------------------------------------------------------------
 
 
-def _readme_table() -> dict[str, list[str]]:
-    lines = README.read_text().splitlines()
-    start = next(i for i, s in enumerate(lines) if s.startswith("<!-- verdicts:"))
+def _marked_table(path: Path, marker: str) -> dict[str, list[str]]:
+    """The rows of the table after the line ``<!-- {marker}: ... -->``, by their first cell."""
+    lines = path.read_text().splitlines()
+    start = next(i for i, s in enumerate(lines) if s.startswith(f"<!-- {marker}:"))
     rows = {}
     for line in lines[start + 1 :]:
         if not line.startswith("|"):
             break
         c = _cells(line)
-        if re.match(r"C\d ", c[0]):
-            rows[c[0].split()[0]] = c
+        rows[c[0]] = c
     return rows
+
+
+def _triple(cell: str, claim: str) -> tuple[str, ...]:
+    """The (estimate, low, high) that ``cell`` quotes as "E [L, H]"."""
+    m = re.fullmatch(rf"({NUM}) \[({NUM}), ({NUM})\]", cell)
+    assert m, f"{claim}: {cell!r} is not 'estimate [low, high]'"
+    return m.groups()
+
+
+def _readme_table() -> dict[str, list[str]]:
+    rows = _marked_table(README, "verdicts")
+    return {k.split()[0]: c for k, c in rows.items() if re.match(r"C\d ", k)}
 
 
 def test_the_readme_verdict_table_is_reports_summary() -> None:
@@ -161,9 +173,8 @@ def test_the_readme_verdict_table_is_reports_summary() -> None:
     assert set(readme) == set(report) == {f"C{i}" for i in range(1, 8)}
     for claim, row in readme.items():
         want = report[claim]
-        m = re.fullmatch(rf"({NUM}) \[({NUM}), ({NUM})\]", row[2])
-        assert m, f"{claim}: {row[2]!r} is not 'estimate [low, high]'"
-        assert _same_triple(m.groups(), (want["est"], want["lo"], want["hi"])), (claim, row[2])
+        quoted = _triple(row[2], claim)
+        assert _same_triple(quoted, (want["est"], want["lo"], want["hi"])), (claim, row[2])
         assert row[3] == want["p"], claim
         assert row[4] == want["seeds"], claim
         assert row[5] == want["verdict"], claim
@@ -187,19 +198,6 @@ def test_the_c4_reading_without_cs_seed_0_is_what_the_readme_says() -> None:
 # --- the quick protocol on both engines (results/reference/README.md) ----------------------------
 
 
-def _marked_table(path: Path, marker: str) -> dict[str, list[str]]:
-    """The rows of the table after the line ``<!-- {marker}: ... -->``, by their first cell."""
-    lines = path.read_text().splitlines()
-    start = next(i for i, s in enumerate(lines) if s.startswith(f"<!-- {marker}:"))
-    rows = {}
-    for line in lines[start + 1 :]:
-        if not line.startswith("|"):
-            break
-        c = _cells(line)
-        rows[c[0]] = c
-    return rows
-
-
 def test_the_engines_table_is_both_references_summaries() -> None:
     table = _marked_table(REFERENCE / "README.md", "engines")
     claims_quoted = {k: v for k, v in table.items() if re.fullmatch(r"C\d", k)}
@@ -210,9 +208,8 @@ def test_the_engines_table_is_both_references_summaries() -> None:
             (REFERENCE_FP32 / "REPORT.md", cells[3], cells[4]),
         ):
             want = _report_summary(report)[name]
-            m = re.fullmatch(rf"({NUM}) \[({NUM}), ({NUM})\]", quoted)
-            assert m, f"{name}: {quoted!r} is not 'estimate [low, high]'"
-            assert _same_triple(m.groups(), (want["est"], want["lo"], want["hi"])), (name, quoted)
+            triple = (want["est"], want["lo"], want["hi"])
+            assert _same_triple(_triple(quoted, name), triple), (name, quoted)
             assert verdict == want["verdict"], (name, report)
 
 
