@@ -46,6 +46,9 @@ class Config:
     far_distance: float  #: +10 when every sensor reads at least this (m)
     collision_terminal: bool  #: a collision ends the episode for the target (false: bootstrap)
     restart_heading: str  #: after a collision face "road" (a road direction), "four" or "random"
+    world: str  #: the simulator: "pymunk" (ours, 2D) or "pybullet" (the 3D cross-check)
+    wheel_slip: float  #: Webots' slipNoise: each wheel's speed x (1 + U(-s, s)) per 32 ms; 0 = exact
+    wall_contact: str  #: a wall touched: "slide" along it, or "stop" (Webots' kinematics mode)
     train_max_steps: int  #: learning episodes without a collision end here (truncated)
     warmup_steps: int  #: steps that only collect experience (paper: 10,000)
     test_interval: int  #: learning steps between test runs (paper: 5,000)
@@ -92,6 +95,8 @@ _CHOICES = {
     "camera": ("body", "nobody"),
     "camera_preset": ("ours", "webots"),
     "restart_heading": ("road", "four", "random"),
+    "world": ("pymunk", "pybullet"),  # world/base.py's WORLDS
+    "wall_contact": ("slide", "stop"),  # world/base.py's WALL_CONTACTS
     "reuse_measure": ("test", "probe"),
     "loss": ("mse", "huber"),
     "device": ("cpu", "cuda", "auto"),
@@ -126,6 +131,52 @@ CAMERA_PRESETS: dict[str, dict[str, float]] = {
         "nobody_camera_forward": 0.08,
     },
 }
+
+
+#: The keys of the first config (the project's first paper.toml): every run has them.
+FIRST_KEYS = frozenset(
+    (
+        "track camera train_max_steps warmup_steps test_interval num_tests test_max_steps "
+        "replay_capacity batch_size epsilon target_update_interval gamma learning_rate "
+        "rmsprop_alpha rmsprop_eps loss double_dqn best_target_reuse reuse_threshold "
+        "profit_sharing ps_k ps_alpha ps_reward ps_until_test device precision"
+    ).split()
+)
+
+#: What each later key meant before it existed: a run whose config.json lacks the key was made
+#: before it and ran with this value (the key's default when it was added, the behaviour the
+#: code had before). The one table for this: the env builds an old run's world from it
+#: (``env.world_options``) and record.py matches an old run's config with it. A new key goes
+#: in here with the behaviour before it, whatever its default (tests/test_config.py checks that
+#: every key is in FIRST_KEYS or here).
+BEFORE_THE_KEY: dict[str, Any] = {
+    "center_line": True,
+    "camera_preset": "ours",
+    **CAMERA_PRESETS["ours"],
+    "camera_noise": 0.0,
+    "actuator_noise": 0.0,
+    "far_distance": 0.12,
+    "collision_terminal": True,
+    "restart_heading": "road",
+    "rmsprop_momentum": 0.0,
+    "rmsprop_centered": False,
+    "probe_starts": False,
+    "reuse_measure": "test",
+    "world": "pymunk",
+    "wheel_slip": 0.0,
+    "wall_contact": "slide",
+}
+
+
+def config_as_run(config: Any) -> dict[str, Any]:
+    """A run's config with every key it lacks (it predates the key) set as it ran:
+    :data:`BEFORE_THE_KEY`'s value.
+
+    Args:
+        config: the ``config`` object of a run's config.json (a mapping), or a Config.
+    """
+    c = config.to_dict() if isinstance(config, Config) else dict(config)
+    return {**{k: v for k, v in BEFORE_THE_KEY.items() if k not in c}, **c}
 
 
 def apply_layer(values: dict[str, Any], layer: dict[str, Any], where: str) -> None:
@@ -291,6 +342,8 @@ def validate(c: Config) -> Config:
         raise bad("camera_noise", "must be in [0, 1] (a share of the full pixel range)")
     if not 0.0 <= c.actuator_noise <= 0.5:
         raise bad("actuator_noise", "must be in [0, 0.5]")
+    if not 0.0 <= c.wheel_slip <= 0.5:
+        raise bad("wheel_slip", "must be in [0, 0.5] (Webots' default slipNoise: 0.1)")
     if not 0.01 <= c.far_distance <= 0.70:
         raise bad("far_distance", "must be within the sensors' range, [0.01, 0.70] m")
     if c.reuse_measure == "probe" and not c.probe_starts:

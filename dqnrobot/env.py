@@ -29,8 +29,9 @@ from gymnasium import spaces
 from gymnasium.wrappers import FrameStackObservation, GrayscaleObservation, TimeLimit
 
 from dqnrobot.actions import BACKWARD, NUM_ACTIONS
-from dqnrobot.config import Config, paper_defaults
+from dqnrobot.config import Config, config_as_run, paper_defaults
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.world.base import WALL_CONTACTS, WORLDS, World, WorldOptions, build_world
 from dqnrobot.world.camera import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
@@ -39,9 +40,8 @@ from dqnrobot.world.camera import (
     mount_geometry,
 )
 from dqnrobot.world.physics import Physics, RobotSpec, wrap_angle
-from dqnrobot.world.sensors import read_sensors
 from dqnrobot.world.topdown import course_picture, draw_robot
-from dqnrobot.world.track import FLOOR_GRAY, Pose, Track, load_track
+from dqnrobot.world.track import Pose, Track, load_track
 
 REWARD_FAR = 10.0
 REWARD_BACKWARD = -10.0
@@ -89,6 +89,20 @@ class RobotEnv(gym.Env):
             share of the full range (Webots' ``Camera.noise``); 0 = none.
         actuator_noise: SD of the random factors ``1 + N(0, SD)`` by which each action's
             travel and heading change are scaled (independently); 0 = exact actions.
+        world: the world that simulates robot and course: ``"pymunk"`` (ours, 2D, the raycast
+            camera) or ``"pybullet"`` (the 3D cross-check; :mod:`dqnrobot.world.base`).
+        wheel_slip: Webots' DifferentialWheels ``slipNoise``: each wheel's speed x
+            ``1 + U(-s, s)``, redrawn per wheel every 32 ms of simulated time; 0 = exact wheels.
+        wall_contact: ``"slide"`` (the robot slides along a wall it touches) or ``"stop"`` (it
+            stops, as in Webots' kinematics mode).
+
+    Attributes:
+        world: the :class:`~dqnrobot.world.base.World` the env drives.
+
+    Version history:
+        v0 (dqnrobot/Figure8-v0): the pymunk world only. Issue 35 added the ``world``,
+            ``wheel_slip`` and ``wall_contact`` keywords; at their defaults every frame,
+            sensor reading and pose is bit for bit what it was (tests/test_worlds.py).
 
     Raises:
         DqnRobotError: an unknown course, camera mount, render mode or world setting.
@@ -108,52 +122,44 @@ class RobotEnv(gym.Env):
         center_line: bool | None = None,
         camera_noise: float | None = None,
         actuator_noise: float | None = None,
+        world: str | None = None,
+        wheel_slip: float | None = None,
+        wall_contact: str | None = None,
     ) -> None:
-        world: dict[str, Any] = {
+        settings: dict[str, Any] = {
             "camera_geometry": camera_geometry,
             "far_distance": far_distance,
             "restart_heading": restart_heading,
             "center_line": center_line,
             "camera_noise": camera_noise,
             "actuator_noise": actuator_noise,
+            "world": world,
+            "wheel_slip": wheel_slip,
+            "wall_contact": wall_contact,
         }
-        if any(v is None for v in world.values()):
+        if any(v is None for v in settings.values()):
             paper = world_options({**paper_defaults(), "camera": camera})
-            world = {k: paper[k] if v is None else v for k, v in world.items()}
-        if world["restart_heading"] not in RESTART_HEADINGS:
-            raise DqnRobotError(
-                f"restart_heading must be one of {', '.join(RESTART_HEADINGS)}, "
-                f"got {world['restart_heading']!r}"
-            )
-        if not (
-            world["camera_noise"] >= 0
-            and world["actuator_noise"] >= 0
-            and world["far_distance"] > 0
-        ):
-            raise DqnRobotError("camera_noise and actuator_noise must be >= 0, far_distance > 0")
+            settings = {k: paper[k] if v is None else v for k, v in settings.items()}
+        _check_settings(settings)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise DqnRobotError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.track = track if isinstance(track, Track) else load_track(track)
         self.mount = camera
-        floor = self.track.floor
-        if not world["center_line"]:
-            floor = np.empty_like(floor)
-            floor[...] = np.array(FLOOR_GRAY, dtype=np.uint8)
-        self.camera = Camera(
-            camera,
-            self.track.walls,
-            floor,
-            self.track.floor_resolution,
-            self.track.wall_height,
-            geometry=world["camera_geometry"],
-        )
-        self.far_distance = float(world["far_distance"])
-        self.restart_heading: str = world["restart_heading"]
-        self.camera_noise = float(world["camera_noise"])
-        self.actuator_noise = float(world["actuator_noise"])
+        geometry: MountGeometry = settings["camera_geometry"]
+        if geometry.mount != camera:
+            raise DqnRobotError(f"camera geometry of mount {geometry.mount!r} given for {camera!r}")
+        self.far_distance = float(settings["far_distance"])
+        self.restart_heading: str = settings["restart_heading"]
+        self.camera_noise = float(settings["camera_noise"])
+        self.actuator_noise = float(settings["actuator_noise"])
         self.render_mode = render_mode
         self.spec_robot = RobotSpec()
-        self.physics = Physics(self.track.walls, self.spec_robot)
+        options = WorldOptions(
+            settings["world"], float(settings["wheel_slip"]), settings["wall_contact"]
+        )
+        self.world: World = build_world(
+            options, self.track, self.spec_robot, geometry, bool(settings["center_line"])
+        )
         self.observation_space = spaces.Box(0, 255, (IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
         self.action_space = spaces.Discrete(NUM_ACTIONS)
         self.steps = 0
@@ -162,8 +168,30 @@ class RobotEnv(gym.Env):
         self.recover_steps = 0
         self._has_pose = False
         self._picture: np.ndarray | None = None
-        x, y, h = self.track.train_starts[0]
-        self.physics.reset(x, y, h)
+        self.world.reset(self.track.train_starts[0])
+
+    @property
+    def physics(self) -> Physics:
+        """The pymunk world's robot and walls (``world = "pymunk"`` only)."""
+        return self._pymunk_part("physics")
+
+    @property
+    def camera(self) -> Camera:
+        """The pymunk world's raycast camera (``world = "pymunk"`` only)."""
+        return self._pymunk_part("camera")
+
+    def _pymunk_part(self, name: str) -> Any:
+        from dqnrobot.world.pymunk_world import PymunkWorld
+
+        if not isinstance(self.world, PymunkWorld):
+            raise DqnRobotError(f"env.{name} is the pymunk world's; this env's world is another")
+        return getattr(self.world, name)
+
+    def close(self) -> None:
+        """Release the world (the pybullet world's physics client)."""
+        self.world.close()
+        super().close()
+
 
     # --- gymnasium API ---------------------------------------------------------------------
 
@@ -186,12 +214,12 @@ class RobotEnv(gym.Env):
         """
         super().reset(seed=seed)
         pose = self._start_pose(options or {})
-        self.physics.reset(*pose)
+        self.world.reset(pose)
         self._has_pose = True
         self.steps = 0
-        x, y, h = self.physics.pose
+        x, y, h = self.world.pose
         self.trail = [(x, y)]
-        return self._observe(x, y, h), self._info(x, y, h, False)
+        return self._observe(), self._info(x, y, h, False)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Drive one action.
@@ -208,11 +236,11 @@ class RobotEnv(gym.Env):
             raise DqnRobotError(f"action must be 0..3, got {action!r}")
         if self.actuator_noise > 0:
             f_distance, f_angle = 1.0 + self.actuator_noise * self.np_random.standard_normal(2)
-            collided = self.physics.step(a, float(f_distance), float(f_angle))
+            collided = self.world.drive(a, self.np_random, float(f_distance), float(f_angle))
         else:
-            collided = self.physics.step(a)
+            collided = self.world.drive(a, self.np_random)
         self.steps += 1
-        x, y, h = self.physics.pose
+        x, y, h = self.world.pose
         self.trail.append((x, y))
         info = self._info(x, y, h, collided)
         if collided:
@@ -223,7 +251,7 @@ class RobotEnv(gym.Env):
             reward = REWARD_FAR
         else:
             reward = 0.0
-        return self._observe(x, y, h), reward, collided, False, info
+        return self._observe(), reward, collided, False, info
 
     def render(self) -> np.ndarray | None:
         """The top-down picture (RGB uint8, y up) with ``render_mode="rgb_array"``, else None."""
@@ -232,13 +260,13 @@ class RobotEnv(gym.Env):
         if self._picture is None:
             self._picture = course_picture(self.track)
         img = self._picture.copy()
-        draw_robot(img, self.track, self.physics.pose, self.trail, self.spec_robot.radius)
+        draw_robot(img, self.track, self.world.pose, self.trail, self.spec_robot.radius)
         return img
 
     # --- helpers ---------------------------------------------------------------------------
 
-    def _observe(self, x: float, y: float, h: float) -> np.ndarray:
-        frame = self.camera.render(x, y, h)
+    def _observe(self) -> np.ndarray:
+        frame = self.world.frame()
         if self.camera_noise > 0:
             # Webots: SD = noise x the channel range, 256 for a colour camera
             noise = self.np_random.normal(0.0, 256.0 * self.camera_noise, frame.shape)
@@ -246,7 +274,7 @@ class RobotEnv(gym.Env):
         return frame
 
     def _info(self, x: float, y: float, h: float, collided: bool) -> dict[str, Any]:
-        sensors = read_sensors(self.physics.space, x, y, h, self.spec_robot.radius)
+        sensors = self.world.sensors()
         return {
             "pose": (x, y, h),
             "sensors": tuple(sensors.tolist()),
@@ -302,14 +330,14 @@ class RobotEnv(gym.Env):
 
     def _recover(self) -> Pose:
         """Back up physically from the current pose towards the center line, pick a direction."""
-        physics, track = self.physics, self.track
-        x, y, _ = physics.pose
+        world, track = self.world, self.track
+        x, y, _ = world.pose
         offset = track.offset(x, y)
         self.recover_steps = 0
         while offset >= RECOVER_TOLERANCE and self.recover_steps < RECOVER_MAX_STEPS:
-            physics.step(BACKWARD)
+            world.drive(BACKWARD, self.np_random)
             self.recover_steps += 1
-            x, y, _ = physics.pose
+            x, y, _ = world.pose
             new = track.offset(x, y)
             # not getting closer (parallel to the line, or past it): backing up will not get there
             stuck = new > offset - RECOVER_MIN_GAIN
@@ -336,8 +364,7 @@ class RobotEnv(gym.Env):
     def get_state(self) -> dict[str, Any]:
         """The env's own state as plain Python values (see :func:`snapshot`)."""
         return {
-            "body": self.physics.state(),
-            "normals": [list(n) for n in self.physics._normals],
+            **self.world.state(),
             "steps": self.steps,
             "trail": [list(p) for p in self.trail],
             "has_pose": self._has_pose,
@@ -352,8 +379,7 @@ class RobotEnv(gym.Env):
         Args:
             state: a dict from :meth:`get_state`.
         """
-        self.physics.set_state(state["body"])
-        self.physics._normals[:] = [tuple(n) for n in state["normals"]]
+        self.world.set_state(state)
         self.steps = int(state["steps"])
         self.trail = [(float(a), float(b)) for a, b in state["trail"]]
         self._has_pose = bool(state["has_pose"])
@@ -389,16 +415,41 @@ def _rng_from_plain(state: dict[str, Any]) -> dict[str, Any]:
 # --- the paper's state ---------------------------------------------------------------------
 
 
-#: What a run whose config.json lacks a world key (made before the key existed) ran with: the
-#: first reading. Its camera keys' are :func:`~dqnrobot.world.camera.mount_geometry`'s own
-#: (``config.CAMERA_PRESETS["ours"]``).
-BEFORE_THE_KEY: dict[str, Any] = {
-    "far_distance": FAR_DISTANCE,
-    "restart_heading": "road",
-    "center_line": True,
-    "camera_noise": 0.0,
-    "actuator_noise": 0.0,
-}
+#: The config keys that are RobotEnv keywords of the same name (:func:`world_options`).
+WORLD_KEYS = (
+    "far_distance",
+    "restart_heading",
+    "center_line",
+    "camera_noise",
+    "actuator_noise",
+    "world",
+    "wheel_slip",
+    "wall_contact",
+)
+
+
+def _check_settings(settings: dict[str, Any]) -> None:
+    """RobotEnv's world keywords in range (the config checks them too: an env built by hand)."""
+    if settings["restart_heading"] not in RESTART_HEADINGS:
+        raise DqnRobotError(
+            f"restart_heading must be one of {', '.join(RESTART_HEADINGS)}, "
+            f"got {settings['restart_heading']!r}"
+        )
+    if not (
+        settings["camera_noise"] >= 0
+        and settings["actuator_noise"] >= 0
+        and settings["far_distance"] > 0
+    ):
+        raise DqnRobotError("camera_noise and actuator_noise must be >= 0, far_distance > 0")
+    if settings["world"] not in WORLDS:
+        raise DqnRobotError(f"world must be one of {', '.join(WORLDS)}, got {settings['world']!r}")
+    if not 0.0 <= settings["wheel_slip"] < 1.0:
+        raise DqnRobotError(f"wheel_slip must be in [0, 1), got {settings['wheel_slip']!r}")
+    if settings["wall_contact"] not in WALL_CONTACTS:
+        raise DqnRobotError(
+            f"wall_contact must be one of {', '.join(WALL_CONTACTS)}, "
+            f"got {settings['wall_contact']!r}"
+        )
 
 
 def world_options(config: Config | Mapping[str, Any]) -> dict[str, Any]:
@@ -407,22 +458,22 @@ def world_options(config: Config | Mapping[str, Any]) -> dict[str, Any]:
     Args:
         config: a Config, ``config.paper_defaults()`` or the ``config`` object of a run's
             config.json (a key it lacks, from a run older than that key, takes the value the
-            run ran with: :data:`BEFORE_THE_KEY`, the mount's default camera).
+            run ran with: :data:`dqnrobot.config.BEFORE_THE_KEY`).
     """
-    c = config.to_dict() if isinstance(config, Config) else dict(config)
+    c = config_as_run(config)
     mount = c.get("camera", "body")
-    geometry: dict[str, float] = {}
-    for key, field in (
-        (f"{mount}_camera_height", "height"),
-        (f"{mount}_camera_forward", "forward"),
-        ("camera_hfov_deg", "hfov_deg"),
-        ("camera_horizon_row", "horizon_row"),
-    ):
-        if key in c:
-            geometry[field] = c[key]
+    geometry = {
+        field: c[key]
+        for key, field in (
+            (f"{mount}_camera_height", "height"),
+            (f"{mount}_camera_forward", "forward"),
+            ("camera_hfov_deg", "hfov_deg"),
+            ("camera_horizon_row", "horizon_row"),
+        )
+    }
     options: dict[str, Any] = {"camera_geometry": mount_geometry(mount, **geometry)}
-    for key, before in BEFORE_THE_KEY.items():
-        options[key] = c.get(key, before)
+    for key in WORLD_KEYS:
+        options[key] = c[key]
     return options
 
 

@@ -14,7 +14,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-from dqnrobot.config import paper_defaults
+from dqnrobot.config import config_as_run
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.layout import CONFIG_JSON, is_done
 
@@ -127,13 +127,9 @@ def config_mismatch(rdir: Path, config: dict[str, Any], seed: int) -> str | None
     record = read_config_record(rdir)
     if record is None:
         return None
-    old = dict(record.get("config", {}))
-    # A key added after the run was made did not exist then: every key is added with the
-    # behaviour before it as its default, so the run matches a config that keeps that default.
-    defaults = paper_defaults()
-    for k in set(config) - set(old):
-        if k in defaults:
-            old[k] = defaults[k]
+    # A key added after the run was made did not exist then: the run ran with the behaviour
+    # before it (config.BEFORE_THE_KEY), so it matches a config that asks for that.
+    old = config_as_run(record.get("config", {}))
     diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
     if record.get("seed") != seed:
         diff.insert(0, "seed")

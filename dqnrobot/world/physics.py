@@ -17,6 +17,7 @@ import numpy as np
 import pymunk
 
 from dqnrobot.actions import BACKWARD, FORWARD, TURN_LEFT, TURN_RIGHT
+from dqnrobot.world.base import SLIP_PERIOD
 
 #: pymunk collision type of the robot's disc (walls keep the default, 0).
 ROBOT_TYPE = 1
@@ -107,12 +108,29 @@ class Physics:
         spec: the robot's dimensions and drive.
     """
 
-    def __init__(self, walls: np.ndarray, spec: RobotSpec | None = None) -> None:
+    def __init__(
+        self,
+        walls: np.ndarray,
+        spec: RobotSpec | None = None,
+        *,
+        wheel_slip: float = 0.0,
+        wall_contact: str = "slide",
+    ) -> None:
         self.spec = spec or RobotSpec()
         self.walls = np.asarray(walls, dtype=np.float64)
+        if not 0.0 <= wheel_slip < 1.0:
+            raise ValueError(f"wheel_slip must be in [0, 1), got {wheel_slip!r}")
+        if wall_contact not in ("slide", "stop"):
+            raise ValueError(f"wall_contact must be 'slide' or 'stop', got {wall_contact!r}")
+        self.wheel_slip = float(wheel_slip)
+        self.stop_at_walls = wall_contact == "stop"
         self._wall_list = [tuple(w) for w in self.walls.tolist()]
         self._speeds = [self.spec.body_speeds(a) for a in range(4)]
+        self._wheels = [self.spec.wheel_speeds(a) for a in range(4)]
         self._dt = self.spec.action_duration / self.spec.substeps
+        # With slip, one substep per slip draw: the action cut into pieces of at most
+        # SLIP_PERIOD (0.5 s -> 16 of 31.25 ms), each wheel's speed redrawn for every piece.
+        self._slip_substeps = math.ceil(self.spec.action_duration / SLIP_PERIOD - 1e-9)
         self._touching = False
         self._normals: list[tuple[float, float]] = []
         self.space: pymunk.Space
@@ -165,35 +183,78 @@ class Physics:
         n = arbiter.normal  # from the robot (the handler's shape a) towards the wall
         self._normals.append((n.x, n.y))
 
-    def step(self, action: int, distance_factor: float = 1.0, angle_factor: float = 1.0) -> bool:
+    def step(
+        self,
+        action: int,
+        distance_factor: float = 1.0,
+        angle_factor: float = 1.0,
+        rng: np.random.Generator | None = None,
+    ) -> bool:
         """Drive one action; return True when the robot touched a wall during it.
 
         Args:
             action: 0 forward, 1 turn right, 2 turn left, 3 backward.
             distance_factor: scales the action's travel (actuator noise; 1 = exact).
             angle_factor: scales the action's heading change (actuator noise; 1 = exact).
+            rng: draws the wheel slip; needed only when ``wheel_slip`` > 0.
         """
+        self._touching = False
+        if self.wheel_slip > 0.0:
+            if rng is None:
+                raise ValueError("wheel_slip > 0 needs an rng to draw the slip from")
+            self._slipping_action(action, distance_factor, angle_factor, rng)
+            return self._touching
         v, w = self._speeds[action]
         if distance_factor != 1.0 or angle_factor != 1.0:
             v, w = v * distance_factor, w * angle_factor
-        body, step, dt = self.body, self.space.step, self._dt
-        self._touching = False
         for _ in range(self.spec.substeps):
-            # the midpoint heading of the substep makes each substep a chord of the true arc
-            a = body.angle + 0.5 * w * dt
-            vx, vy = v * math.cos(a), v * math.sin(a)
-            # pymunk moves the body with this velocity *before* it looks for contacts, so a
-            # wall touched in the last substep must be honoured here: drop the velocity's
-            # component into it (the robot slides along or stops at the wall)
-            for nx, ny in self._normals:
-                into = vx * nx + vy * ny
-                if into > 0.0:
-                    vx, vy = vx - into * nx, vy - into * ny
-            self._normals.clear()
-            body.velocity = (vx, vy)
-            body.angular_velocity = w
-            step(dt)
+            self._substep(v, w, self._dt)
         return self._touching
+
+    def _slipping_action(
+        self, action: int, distance_factor: float, angle_factor: float, rng: np.random.Generator
+    ) -> None:
+        # Webots' DifferentialWheels slipNoise: each wheel's commanded speed x (1 + U(-s, s)),
+        # drawn independently per wheel for every simulation step of SLIP_PERIOD.
+        vl0, vr0 = self._wheels[action]
+        s, track = self.wheel_slip, self.spec.axle_track
+        n = self._slip_substeps
+        dt = self.spec.action_duration / n
+        for ul, ur in rng.uniform(-s, s, (n, 2)).tolist():
+            vl, vr = vl0 * (1.0 + ul), vr0 * (1.0 + ur)
+            self._substep(
+                (vl + vr) / 2 * distance_factor, (vr - vl) / track * angle_factor, dt
+            )
+
+    def _substep(self, v: float, w: float, dt: float) -> None:
+        body = self.body
+        # the midpoint heading of the substep makes each substep a chord of the true arc
+        a = body.angle + 0.5 * w * dt
+        vx, vy = v * math.cos(a), v * math.sin(a)
+        # pymunk moves the body with this velocity *before* it looks for contacts, so a wall
+        # touched in the last substep must be honoured here: drop the velocity's component
+        # into it (the robot slides along or stops at the wall), or with wall_contact "stop"
+        # the whole velocity (Webots' kinematics mode: the robot "will not slide on a wall")
+        for nx, ny in self._normals:
+            into = vx * nx + vy * ny
+            if into > 0.0:
+                if self.stop_at_walls:
+                    vx, vy = 0.0, 0.0
+                    break
+                vx, vy = vx - into * nx, vy - into * ny
+        self._normals.clear()
+        body.velocity = (vx, vy)
+        body.angular_velocity = w
+        self.space.step(dt)
+
+    @property
+    def contact_normals(self) -> list[tuple[float, float]]:
+        """The wall normals touched in the last substep (the next substep honours them)."""
+        return list(self._normals)
+
+    @contact_normals.setter
+    def contact_normals(self, normals: list[tuple[float, float]]) -> None:
+        self._normals[:] = [(float(a), float(b)) for a, b in normals]
 
     @property
     def pose(self) -> tuple[float, float, float]:
