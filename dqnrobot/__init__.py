@@ -5,7 +5,9 @@ Importing the package registers two gymnasium ids by entry-point string (nothing
 imported until an env is made):
 
 * ``dqnrobot/Figure8-v0``: the training course;
-* ``dqnrobot/Concave-v0``: the generalisation course.
+* ``dqnrobot/Concave-v0``: the generalisation course;
+* ``dqnrobot/Figure8-3D-v0``, ``dqnrobot/Concave-3D-v0``: the same courses in the second,
+  independent world, pybullet's 3D bodies and renderer (``world="pybullet"``, issue 35).
 
 Both give the paper's state in the world a run trains in (RobotEnv's defaults: the camera,
 restart and reward keys of ``experiments/paper.toml``; RobotEnv keywords override them), like
@@ -27,12 +29,17 @@ _PAPER_WRAPPERS = (
     ),
 )
 
-for _id, _track in (("dqnrobot/Figure8-v0", "figure8"), ("dqnrobot/Concave-v0", "concave")):
+for _id, _kwargs in (
+    ("dqnrobot/Figure8-v0", {"track": "figure8"}),
+    ("dqnrobot/Concave-v0", {"track": "concave"}),
+    ("dqnrobot/Figure8-3D-v0", {"track": "figure8", "world": "pybullet"}),
+    ("dqnrobot/Concave-3D-v0", {"track": "concave", "world": "pybullet"}),
+):
     if _id not in registry:  # a reload must not warn about re-registering
         register(
             id=_id,
             entry_point="dqnrobot.env:RobotEnv",
-            kwargs={"track": _track},
+            kwargs=_kwargs,
             max_episode_steps=1000,
             additional_wrappers=_PAPER_WRAPPERS,
         )

@@ -47,7 +47,7 @@ class Config:
     collision_terminal: bool  #: a collision ends the episode for the target (false: bootstrap)
     restart_heading: str  #: after a collision face "road" (a road direction), "four" or "random"
     world: str  #: the simulator: "pymunk" (ours, 2D) or "pybullet" (the 3D cross-check)
-    wheel_slip: float  #: Webots' slipNoise: each wheel's speed x (1 + U(-s, s)) per 32 ms; 0 = exact
+    wheel_slip: float  #: Webots' slipNoise: wheel speeds x (1 + U(-s, s)) per 32 ms; 0 = exact
     wall_contact: str  #: a wall touched: "slide" along it, or "stop" (Webots' kinematics mode)
     train_max_steps: int  #: learning episodes without a collision end here (truncated)
     warmup_steps: int  #: steps that only collect experience (paper: 10,000)

@@ -192,7 +192,6 @@ class RobotEnv(gym.Env):
         self.world.close()
         super().close()
 
-
     # --- gymnasium API ---------------------------------------------------------------------
 
     def reset(

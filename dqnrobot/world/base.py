@@ -140,7 +140,9 @@ def build_world(
         return PymunkWorld(track, spec, geometry, center_line, options)
     if options.world == "pybullet":
         try:
-            import pybullet  # noqa: F401
+            from dqnrobot.world.bullet import import_pybullet
+
+            import_pybullet()
         except ImportError:
             raise DqnRobotError(
                 "world = 'pybullet' needs the pybullet package: pip install pybullet "

@@ -222,9 +222,7 @@ class Physics:
         dt = self.spec.action_duration / n
         for ul, ur in rng.uniform(-s, s, (n, 2)).tolist():
             vl, vr = vl0 * (1.0 + ul), vr0 * (1.0 + ur)
-            self._substep(
-                (vl + vr) / 2 * distance_factor, (vr - vl) / track * angle_factor, dt
-            )
+            self._substep((vl + vr) / 2 * distance_factor, (vr - vl) / track * angle_factor, dt)
 
     def _substep(self, v: float, w: float, dt: float) -> None:
         body = self.body
