@@ -102,3 +102,14 @@ def test_a_killed_3d_run_resumes_to_the_uninterrupted_results(tmp_path: Path) ->
     b = torch.load(ref / "model.pt", weights_only=True)
     for k in a["online"]:
         assert torch.equal(a["online"][k], b["online"][k]), k
+
+
+def test_bench_env_times_the_3d_world(capsys) -> None:
+    from dqnrobot.bench.env import TARGET_3D_STEPS_PER_S, bench_env
+
+    out = bench_env(steps=60, world="pybullet")
+    assert set(out) >= {"3d_env_steps_per_s", "3d_drive_ms", "3d_frame_ms", "3d_sensors_ms"}
+    assert out["3d_env_steps_per_s"] > 0 and 0 < out["3d_frame_ms"] < 100
+    printed = capsys.readouterr().out
+    assert f"the target of {TARGET_3D_STEPS_PER_S:.0f}" in printed
+    assert "env_steps_per_s " not in printed.replace("3d env_steps_per_s", "")  # 3D only

@@ -132,7 +132,10 @@ def write_world_figures(out: Path) -> list[Path]:
     """Write the world's figures as PNGs into ``out`` (created).
 
     Files: ``fig4_course.png`` (the 8), ``fig7_starts.png`` (its training and test starts),
-    ``fig10_concave.png`` (the generalisation course and its starts), ``fig6_camera.png``.
+    ``fig10_concave.png`` (the generalisation course and its starts), ``fig6_camera.png``;
+    where pybullet is installed, ``fig6_worlds.png`` (the same poses in both worlds) and
+    ``worlds.md`` (how alike the worlds' frames, sensors and motion are:
+    :func:`dqnrobot.analysis.worlds.likeness_markdown`).
 
     Args:
         out: the output folder.
@@ -143,7 +146,7 @@ def write_world_figures(out: Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     eight, concave = load_track("figure8"), load_track("concave")
-    return [
+    written = [
         course_figure(eight, out / "fig4_course.png", "The 8 course (cf. paper Fig. 4)", False),
         course_figure(
             eight, out / "fig7_starts.png", "Start poses on the 8 (cf. paper Fig. 7)", True
@@ -153,3 +156,14 @@ def write_world_figures(out: Path) -> list[Path]:
         ),
         write_camera_sheet(out / "fig6_camera.png"),
     ]
+    try:
+        from dqnrobot.world.bullet import import_pybullet
+
+        import_pybullet()
+    except ImportError:
+        return written  # the 3D world is not installed: the 2D pictures only
+    from dqnrobot.analysis.worlds import likeness_markdown, worlds_figure
+
+    written.append(worlds_figure(out / "fig6_worlds.png"))
+    (out / "worlds.md").write_text(likeness_markdown(), encoding="utf-8")
+    return [*written, out / "worlds.md"]

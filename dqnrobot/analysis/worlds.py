@@ -437,3 +437,64 @@ def calibrate(
             new.append((kv, kw))
         factors = new
     return factors
+
+
+#: The world study's three levels (experiments/studies/world.toml) as world options.
+STUDY_WORLDS: tuple[tuple[str, WorldOptions], ...] = (
+    ("ours", WorldOptions("pymunk", 0.0, "slide")),
+    ("era", WorldOptions("pymunk", 0.1, "stop")),
+    ("pybullet", WorldOptions("pybullet", 0.0, "slide")),
+)
+
+
+def likeness_markdown(spread_actions: int = 400) -> str:
+    """The worlds side by side in numbers, as ``dqnrobot world`` writes them (``worlds.md``).
+
+    Per course and mount (the Webots camera preset, the default): each world's pixel shares of
+    wall, floor, line and body from the test starts, the share of pixels of the same class in
+    both, and the largest sensor difference; then each study world's open-floor motion per
+    action (mean and SD of travel and turn over ``spread_actions`` random actions).
+
+    Args:
+        spread_actions: random actions per world for the motion table.
+    """
+    lines = [
+        "# The two worlds side by side",
+        "",
+        "Written by `dqnrobot world` (dqnrobot/analysis/worlds.py). Camera preset `webots`.",
+        "",
+        "## Camera frames from the test starts",
+        "",
+        "| course | mount | world | wall | floor | line | body | same class in both |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for course in ("figure8", "concave"):
+        for mount in ("body", "nobody"):
+            got = frames_side_by_side(track=course, mount=mount)
+            for world in ("pymunk", "pybullet"):
+                s = got["shares"][world]
+                shares = " | ".join(f"{100 * s[c]:.1f} %" for c in CLASSES)
+                lines.append(
+                    f"| {course} | {mount} | {world} | {shares} | {100 * got['agreement']:.1f} % |"
+                )
+    lines += ["", "## Distance sensors from the test starts", ""]
+    for course in ("figure8", "concave"):
+        got = sensors_side_by_side(track=course)
+        lines.append(
+            f"- {course}: largest |pymunk - pybullet| {1000 * got['max_difference']:.2f} mm, "
+            f"mean {1000 * got['mean_difference']:.3f} mm ({len(got['poses'])} poses x 8)"
+        )
+    lines += [
+        "",
+        f"## Motion per action on an open floor ({spread_actions} random actions a world)",
+        "",
+        "| world | action | travel (cm) | turn (deg) |",
+        "|---|---|---|---|",
+    ]
+    for name, options in STUDY_WORLDS:
+        for action, m in action_spread(options, spread_actions).items():
+            lines.append(
+                f"| {name} | {action} | {m['travel_mean_cm']:.2f} ± {m['travel_sd_cm']:.2f} | "
+                f"{m['turn_mean_deg']:.2f} ± {m['turn_sd_deg']:.2f} |"
+            )
+    return "\n".join(lines) + "\n"

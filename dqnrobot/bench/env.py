@@ -15,12 +15,15 @@ import cv2
 import numpy as np
 
 from dqnrobot.config import load_config
+from dqnrobot.errors import DqnRobotError
 from dqnrobot.env import RobotEnv
 from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.world.sensors import read_sensors
 
 #: The paper's protocol is 260,000 steps per run; at this rate the world costs ~2 min of it.
 TARGET_STEPS_PER_S = 2000.0
+#: The 3D world (issue 35): at this rate a run there takes at most ~1.3x as long as in ours.
+TARGET_3D_STEPS_PER_S = 200.0
 
 
 def _rate(n: int, fn: Callable[[int], Any]) -> float:
@@ -49,11 +52,13 @@ def _drive(env: Any, steps: int, seed: int) -> tuple[float, float, int]:
     return steps / (time.process_time() - t0), steps / (time.perf_counter() - w0), resets
 
 
-def bench_env(steps: int = 3000) -> dict[str, float]:
+def bench_env(steps: int = 3000, world: str = "pymunk") -> dict[str, float]:
     """Measure env steps/s (physics + sensors + camera) and its parts, and render frames/s.
 
     Args:
         steps: env steps of the main measurement (the parts use the same count).
+        world: ``"pymunk"`` (ours: the keys below), ``"pybullet"`` (the 3D world: the keys of
+            :func:`bench_3d`, prefixed ``3d_``) or ``"both"``.
 
     Returns:
         a dict of rates per CPU second: ``env_steps_per_s`` (RobotEnv under a random policy,
@@ -63,12 +68,47 @@ def bench_env(steps: int = 3000) -> dict[str, float]:
         ``space_rebuild_per_s``, ``sensors_per_s``, ``camera_frames_per_s``, ``offset_per_s``,
         ``render_frames_per_s``; printed too.
     """
+    if world not in ("pymunk", "pybullet", "both"):
+        raise DqnRobotError(f"--world must be pymunk, pybullet or both, got {world!r}")
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        return _bench(steps)
+        out = _bench(steps) if world != "pybullet" else {}
+        if world != "pymunk":
+            out.update({f"3d_{k}": v for k, v in bench_3d(max(1, steps // 3)).items()})
+        return out
     finally:
         cv2.setNumThreads(threads)
+
+
+def bench_3d(steps: int = 1000) -> dict[str, float]:
+    """The pybullet world's rates: the paper env (``world = "pybullet"``, gray + frame stack)
+    under a random policy with its recoveries, and the world's own parts per call.
+
+    Args:
+        steps: env steps to time (the world's parts use the same count).
+
+    Returns:
+        ``env_steps_per_s`` (per CPU second), ``env_steps_wall_per_s``, and from
+        :func:`dqnrobot.world.bullet.bench_world` ``world_steps_per_s``, ``drive_ms``,
+        ``sensors_ms``, ``frame_ms``; printed too, with the target.
+    """
+    from dqnrobot.world.bullet import bench_world
+
+    env = make_run_env(load_config("method-d", overrides=["world=pybullet"]), 1000)
+    out: dict[str, float] = {}
+    out["env_steps_per_s"], out["env_steps_wall_per_s"], _ = _drive(env, steps, seed=0)
+    world = env.unwrapped.world
+    parts = bench_world(world, env.unwrapped.track.train_starts[0], steps)
+    out["world_steps_per_s"] = parts["steps_per_s"]
+    for key in ("drive_ms", "sensors_ms", "frame_ms"):
+        out[key] = parts[key]
+    env.close()
+    for key, value in out.items():
+        print(f"3d {key:23s} {value:10.2f}")
+    verdict = "meets" if out["env_steps_per_s"] >= TARGET_3D_STEPS_PER_S else "is below"
+    print(f"3d env steps/s {verdict} the target of {TARGET_3D_STEPS_PER_S:.0f}")
+    return out
 
 
 def _bench(steps: int) -> dict[str, float]:
