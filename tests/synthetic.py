@@ -291,7 +291,9 @@ def build_noisy(root: Path) -> Path:
                 root,
                 m,
                 s,
-                [level[s]] * NUM_TESTS,
+                # the methods' runs are other runs (a report finds runs that repeat each other
+                # from their rows, and a comparison of a run with itself has no verdict)
+                [level[s] + 0.5 * METHODS.index(m)] * NUM_TESTS,
                 collided=crash,
                 steps=[TEST_MAX_STEPS if s == 1 else 10 + 10 * s] * NUM_TESTS,
                 qfn=qfns[s],

@@ -23,10 +23,10 @@ else:  # the CPU engine sets the allocator itself: leave glibc's defaults this t
     kernels.module()
     checks._results = dict.fromkeys(checks.CHECKS, "ok")
 from dqnrobot.agent.learner import DQNLearner
-from dqnrobot.bench.train import _random_memory
+from dqnrobot.bench.yardstick import random_memory
 from dqnrobot.config import load_config
 learner = DQNLearner(load_config("method-d"), seed=0)
-memory = _random_memory(500, 500)
+memory = random_memory(500, 500)
 batches = [memory.sample(32) for _ in range(60)]
 for b in batches[:40]:  # the heap reaches its steady size
     learner.update(b)

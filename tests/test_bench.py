@@ -1,5 +1,6 @@
-"""`dqnrobot bench train --quick`: the numbers exist, are positive and agree with each other, and
-the yardstick is the paper's DQN update."""
+"""`dqnrobot bench train --quick`: the numbers exist, are positive and agree with each other, the
+update is held against a ceiling measured in the same run (no share above 100 % without its
+reason), and the yardstick is the paper's DQN update."""
 
 import dataclasses
 import json
@@ -11,19 +12,19 @@ import torch
 
 from dqnrobot.agent.engine import cpuinfo, select
 from dqnrobot.agent.learner import DQNLearner
-from dqnrobot.bench.train import (
-    DRAWS_PER_TARGET,
-    YardstickUpdate,
-    _loop_steps,
-    _random_memory,
-    _update_counts,
-    bench_train,
-    fp32_peak,
+from dqnrobot.bench import table
+from dqnrobot.bench.ceiling import (
+    Ceiling,
+    above_ceiling_reason,
+    ceiling_share,
+    gemm_ceiling,
     layer_macs,
-    targets,
     update_flops,
-    update_sides,
 )
+from dqnrobot.bench.table import targets
+from dqnrobot.bench.train import bench_train, ceiling_keys, loop_steps
+from dqnrobot.bench.update import DRAWS_PER_TARGET, update_counts, update_sides
+from dqnrobot.bench.yardstick import YardstickUpdate, random_memory
 from dqnrobot.config import experiments_dir, load_config
 
 KEYS = {
@@ -96,8 +97,25 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
         update_flops(32, out["target_forwards_per_update"]) / 1e9
     )
     assert out["update_gflops"] == pytest.approx(out["update_gflop"] * 1e3 / out["update_ms"])
-    if out["peak_gflops"] is not None:
-        assert out["update_peak_share"] == pytest.approx(out["update_gflops"] / out["peak_gflops"])
+    # the ceiling: a 1024 x 1024 fp32 GEMM on one thread, before and after the updates, the
+    # better kept; every engine's nominal rate is held against it
+    ceiling = out["ceiling_gflops"]
+    assert ceiling == max(out["ceiling_runs"].values()) > 0
+    assert set(out["ceiling_runs"]) == {"before", "after"}
+    assert (out["ceiling"]["n"], out["ceiling"]["threads"]) == (1024, 1)
+    assert out["flop_count"].startswith("nominal")
+    default = "default" if "default" in engines else "plain"
+    for side, e in engines.items():
+        assert e["ceiling_share"] == pytest.approx(e["gflops"] / ceiling), side
+    assert out["update_ceiling_share"] == engines[default]["ceiling_share"]
+    shares = {k: v for k, v in out.items() if k.endswith("_ceiling_share")}
+    # a share above 100 % is printed with its reason, and only such a share
+    assert set(out["above_ceiling"]) == {k for k, v in shares.items() if v > 1}
+    text = table.render(out)
+    for key, why in out["above_ceiling"].items():
+        assert f"* {key} above 100 %: {why}" in text
+    assert "ceiling   torch.mm of two 1024 x 1024 fp32 matrices, 1 thread" in text
+    assert "peak" not in text.split("\n\n")[0]  # no nominal-clock peak any more
     # the targets are this CPU's, each judged on its measured value
     assert written["targets"] == json.loads(json.dumps(targets(out["cpu_features"])))
     for key, (op, bound, _) in out["targets"].items():
@@ -119,7 +137,7 @@ def test_quick_bench_numbers_are_complete_and_consistent(quick: tuple[dict, dict
         # memory, which holds as many transitions as the round draws / 1.6 (the paper's full
         # memory over C steps): 20 target forwards per update, as in a paper run, and the
         # other minibatches hit.
-        _, _, per_round = _update_counts(quick=True)
+        _, _, per_round = update_counts(quick=True)
         assert out["target_forwards_per_update"] == pytest.approx(32 / DRAWS_PER_TARGET, rel=0.05)
         assert out["target_cache_hit_rate"] == pytest.approx(1 - 1 / per_round)
     assert sum(out["seconds"].values()) <= out["bench_seconds"]
@@ -143,15 +161,45 @@ def test_update_flops_is_the_hand_count() -> None:
     assert update_flops(32, 0) == pytest.approx(update_flops(32, 20) - 20 * 2 * forward)
 
 
-def test_fp32_peak_is_lanes_times_fma_units_times_clock() -> None:
-    none = dict.fromkeys(cpuinfo.FEATURES.values(), False)
-    avx512 = {**none, "AVX-512": True, "AVX2": True, "FMA": True}
-    assert fp32_peak(avx512, 2600.0)[0] == pytest.approx(16 * 2 * 2 * 2.6)
-    assert fp32_peak({**none, "AVX2": True, "FMA": True}, 3000.0)[0] == pytest.approx(96.0)
-    assert fp32_peak({**none, "NEON": True}, 2000.0)[0] == pytest.approx(32.0)
-    assert fp32_peak({**none, "AVX2": True}, 3000.0)[0] is None  # no FMA
-    assert fp32_peak(avx512, None)[0] is None
-    assert "assumed" in fp32_peak(avx512, 2600.0)[1]
+def test_the_ceiling_is_a_measured_gemm() -> None:
+    c = gemm_ceiling(n=256, reps=2)
+    assert (c.n, c.reps, c.threads) == (256, 2, torch.get_num_threads())
+    assert c.gflops > 0 and c.wall_gflops > 0
+    assert c.as_dict()["gflops"] == c.gflops
+    assert ceiling_share(50.0, 100.0) == 0.5
+    assert ceiling_share(None, 100.0) is None and ceiling_share(50.0, None) is None
+
+
+def test_a_share_above_the_ceiling_names_its_reason() -> None:
+    """A nominal rate above the measured ceiling is flagged with why it can be: bf16 products,
+    or pooled_grads skipping the zero gradients the dense count includes."""
+    fp32 = {"name": "cpu-fp32", "kernels": ["pool_relu", "pooled_grads", "rmsprop"]}
+    bf16 = {"name": "cpu-bf16", "kernels": ["first_layer_amx"]}
+    out = {
+        "engines": {
+            "baseline": {"gflops": 40.0},
+            "plain": {"gflops": 60.0, "engine": {"name": "plain", "kernels": []}},
+            "default": {"gflops": 120.0, "engine": fp32},
+            "bf16": {"gflops": 300.0, "engine": bf16},
+        }
+    }
+    before = Ceiling(gflops=90.0, wall_gflops=80.0, n=1024, reps=5, threads=1)
+    after = Ceiling(gflops=100.0, wall_gflops=95.0, n=1024, reps=5, threads=1)
+    keys = ceiling_keys(out, before, after)
+    assert keys["ceiling_gflops"] == 100.0  # the better of the two
+    assert keys["ceiling_runs"] == {"before": 90.0, "after": 100.0}
+    assert keys["update_ceiling_share"] == pytest.approx(1.2)
+    assert keys["bf16_ceiling_share"] == pytest.approx(3.0)
+    assert out["engines"]["baseline"]["ceiling_share"] == pytest.approx(0.4)
+    assert "plain_ceiling_share" not in keys  # the plain engine is a row of its own only
+    assert keys["above_ceiling"] == {
+        "update_ceiling_share": above_ceiling_reason(fp32),
+        "bf16_ceiling_share": above_ceiling_reason(bf16),
+    }
+    out["engines"]["default"]["gflops"] = 99.0
+    assert "update_ceiling_share" not in ceiling_keys(out, before, after)["above_ceiling"]
+    assert "nominal" in above_ceiling_reason(fp32) and "bf16" in above_ceiling_reason(bf16)
+    assert above_ceiling_reason(None).startswith("unexplained")
 
 
 def test_targets_are_per_cpu() -> None:
@@ -168,11 +216,11 @@ def test_targets_are_per_cpu() -> None:
 
 
 def test_loop_is_sized_to_its_time_budget() -> None:
-    assert _loop_steps(quick=False, update_ms=4.0) == (1_000, 2_000)  # AMX: the most
-    warmup, steps = _loop_steps(quick=False, update_ms=35.0)  # an AVX2-only core
+    assert loop_steps(quick=False, update_ms=4.0) == (1_000, 2_000)  # AMX: the most
+    warmup, steps = loop_steps(quick=False, update_ms=35.0)  # an AVX2-only core
     assert 1_000 <= steps < 2_000 and steps * 36.5e-3 <= 45.0
-    assert _loop_steps(quick=False, update_ms=500.0)[1] == 300  # never fewer
-    assert _loop_steps(quick=True, update_ms=35.0)[1] <= 300
+    assert loop_steps(quick=False, update_ms=500.0)[1] == 300  # never fewer
+    assert loop_steps(quick=True, update_ms=35.0)[1] <= 300
 
 
 def test_bf16_is_not_timed_without_amx(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -204,7 +252,7 @@ def test_the_yardstick_is_the_papers_update() -> None:
         ):
             dst.copy_(src)
     assert sum(p.numel() for p in yardstick.online.parameters()) == 185_668
-    memory = _random_memory(500, 500)
+    memory = random_memory(500, 500)
     assert len(memory) == 500
     with torch.random.fork_rng(devices=[]):
         for _ in range(3):

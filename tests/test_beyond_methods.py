@@ -3,7 +3,6 @@ early) and method-g (reuse judged on the probe), on synthetic runs whose answers
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
@@ -243,20 +242,21 @@ def test_without_a_probe_everywhere_the_one_start_measure_is_used(tmp_path: Path
 def test_the_published_f_runs_repeat_d_until_profit_sharing_switches_off() -> None:
     # (f) is (d) with Profit Sharing off after test 20: the same seed gives the same first 20
     # tests, so the report must say its early (f) - (d) rows are one measurement, not two
-    from dqnrobot.analysis.beyond import _shared_tests_line
+    from dqnrobot.analysis.results import load_evals, repeated_tests
 
     runs = analysed_runs(Path(__file__).parents[1] / "results/paper")
     f_seeds = sorted(r.seed for r in runs if r.method == "method-f")
-    line = " ".join(_shared_tests_line(runs, "method-f", "method-d"))
-    shared = re.findall(r"seed (\d+): tests 1–(\d+)", line)
-    assert f_seeds and shared == [(str(k), "20") for k in f_seeds], line
-    assert _shared_tests_line(runs, "method-f", "method-e") == []  # no (e) runs published
+    evals = load_evals(runs)
+    assert f_seeds and repeated_tests(evals, None, "method-f", "method-d") == dict.fromkeys(
+        f_seeds, 20
+    )
+    assert repeated_tests(evals, None, "method-f", "method-e") == {}  # no (e) runs published
 
 
 def test_the_published_g_runs_repeat_b_while_their_reuse_never_fires() -> None:
     # (g) is (c) judging reuse on the probe, and (c) is (b) until a reuse fires: a (g) run whose
     # reuse never fired is its seed's (b) run, row for row, and the report must say so
-    from dqnrobot.analysis.beyond import _shared_tests_line
+    from dqnrobot.analysis.results import load_evals, repeated_tests
 
     runs = analysed_runs(Path(__file__).parents[1] / "results/paper")
     never_fired = sorted(
@@ -264,7 +264,5 @@ def test_the_published_g_runs_repeat_b_while_their_reuse_never_fires() -> None:
         for r in runs
         if r.method == "method-g" and pd.read_csv(r.path / "evals.csv")["reuse_fired"].sum() == 0
     )
-    line = " ".join(_shared_tests_line(runs, "method-g", "method-b", "until its reuse fires"))
-    assert "until its reuse fires" in line
-    shared = dict(re.findall(r"seed (\d+): tests 1–(\d+)", line))
-    assert never_fired and all(shared[str(k)] == "50" for k in never_fired), line
+    shared = repeated_tests(load_evals(runs), None, "method-g", "method-b")
+    assert never_fired and all(shared[k] == 50 for k in never_fired), shared

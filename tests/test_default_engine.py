@@ -10,13 +10,8 @@ import pytest
 
 from dqnrobot.agent.engine import select
 from dqnrobot.agent.learner import DQNLearner
-from dqnrobot.bench.train import (
-    DRAWS_PER_TARGET,
-    THREADS,
-    _random_memory,
-    _torch_threads,
-    learner_step,
-)
+from dqnrobot.bench.update import DRAWS_PER_TARGET, learner_step
+from dqnrobot.bench.yardstick import THREADS, random_memory, torch_threads
 from dqnrobot.config import experiments_dir, load_config
 
 #: Warm-up updates, rounds and updates per round: ~3 s on AMX, ~15 s on an AVX2-only core
@@ -35,9 +30,9 @@ def test_default_engine_is_at_least_as_fast_as_the_plain_one() -> None:
     # The bench's protocol: a round is one target's life in a memory drawn 1.6 times per target,
     # as in the paper's run, so the default's target-value cache saves what it saves there.
     size = round(PER_ROUND * paper.batch_size / DRAWS_PER_TARGET)
-    memory = _random_memory(size, size)
+    memory = random_memory(size, size)
     batches = [memory.sample(paper.batch_size) for _ in range(WARM + ROUNDS * PER_ROUND)]
-    with _torch_threads(THREADS):
+    with torch_threads(THREADS):
         learners = {
             precision: DQNLearner(dataclasses.replace(paper, precision=precision), seed=0)
             for precision in ("fp32", paper.precision)

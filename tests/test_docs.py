@@ -11,7 +11,12 @@
 - The few other numbers the prose quotes from the results files (the collapsed (c) seed 0, the
   era study's reuse test by test, the wall time, the runs the era study shares with the paper's
   protocol) are recomputed from the committed files.
-- Every file path, ``dqnrobot`` command and method named in README.md and ``docs/`` exists.
+- What the README, the studies' README and the reference README say of the start share, (d)'s
+  drops, the center line and the claims the quick references cannot judge is what the reports
+  print (issue 37).
+- The README's timings table keeps one short row per command and CPU kind.
+- Every file path, module path, README section, ``SPEC §`` section, ``dqnrobot`` command and
+  method named in README.md and ``docs/`` exists.
 """
 
 from __future__ import annotations
@@ -39,11 +44,7 @@ REFERENCE = REPO / "results/reference"
 REFERENCE_FP32 = REFERENCE / "fp32-fast"
 PAPER_METHODS = ("method-a", "method-b", "method-c", "method-d")
 
-DOCS = [
-    README,
-    *sorted((REPO / "docs").glob("*.md")),
-    *sorted((REPO / "docs/choices").glob("*.md")),
-]
+DOCS = [README, *sorted((REPO / "docs").rglob("*.md"))]
 #: Files whose quoted intervals must come from a report (the docs and the studies' prose).
 QUOTING = [
     *DOCS,
@@ -357,8 +358,10 @@ def test_the_wall_times_are_reports() -> None:
     total = f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
     shares = [float(r[4]) for r in rows]
     probe = f"{min(shares):.1f}–{max(shares):.1f} %"
-    readme = _flat(README)
-    assert f"{total} (h:mm:ss) of runs" in readme and f"the probe {probe}" in readme
+    assert f"{total} (h:mm:ss) of runs" in _flat(README)
+    speed = _flat(REPO / "docs/choices/speed.md")
+    assert f"{total} (h:mm:ss) of runs" in speed and f"the probe {probe}" in speed
+    assert f"The probe's share of the paper protocol's wall time, {probe} per method" in speed
     assert f"the probe at {probe}" in _flat(REPO / "docs/choices/study.md")
 
 
@@ -475,3 +478,299 @@ def test_the_readme_is_a_front_door() -> None:
     # Speed figures live in docs/choices/speed.md only.
     for doc in (README, REPO / "docs/paper.md"):
         assert not re.search(r"steps/s|ms per update|update_speedup|\d\s?× faster", doc.read_text())
+
+
+# --- what the prose makes of the numbers (issue 37) ----------------------------------------------
+
+
+def _section(text: str, heading: str) -> str:
+    return text.split(f"\n## {heading}", 1)[1].split("\n## ", 1)[0]
+
+
+def test_the_readme_quotes_the_start_share_both_ways() -> None:
+    """(d)'s start − network share over all 24 starts and over the 20 that need no reversing, as
+    REPORT.md's table gives them, and what makes the difference: the starts no network escapes."""
+    section = _section(REPORT.read_text(), "Beyond the paper: the start against the network")
+    rows = {}
+    for line in section.splitlines():
+        c = _cells(line)
+        if c[0].startswith("(d) ") and len(c) == 8:
+            rows[c[1]] = (c[5], c[7])
+    assert set(rows) == {"all 24", "20 (no reversing)"}
+    readme = _flat(README)
+    for starts, words in (("all 24", "over all 24 starts"), ("20 (no reversing)", "over the 20")):
+        gap, verdict = rows[starts]
+        est, lo, hi = (_thousands_or_float(v) for v in _triple(gap, starts))
+        assert words in readme
+        assert (
+            f'{est} [{lo}, {hi}], 5 seeds, "{verdict}"' in readme
+            or f'{est} [{lo}, {hi}], "{verdict}"' in readme
+        ), (starts, gap, verdict)
+    # the starts that make the difference: no network of any method got away from them
+    assert _never_escaped_starts(section) == ["9", "21"]
+    assert "The difference is starts 9 and 21, which no network escapes" in readme
+
+
+def _thousands_or_float(v: str) -> str:
+    """A report's number as the README writes it (a minus sign, not a hyphen)."""
+    return v.replace("-", "−")
+
+
+def _never_escaped_starts(section: str) -> list[str]:
+    """The starts of REPORT.md's escape table that every method escaped in 0.00 of the tests."""
+    lines = [s for s in section.splitlines() if s.startswith("| method | start ")]
+    head = _cells(lines[0])
+    table = section.split(lines[0], 1)[1].splitlines()[2:]
+    rows = [_cells(s) for s in table if s.startswith("| (")]
+    out = []
+    for j, name in enumerate(head[1:-1], start=1):
+        if all(r[j].startswith("0.00 [0.00, 0.00]") for r in rows):
+            out.append(name.split()[1])
+    return out
+
+
+def test_the_readme_states_the_drop_analysis_null_and_finding() -> None:
+    """The null (observed − expected has mean 0), why its interval lies below 0 (the draws'
+    hits of the starts no network escapes) and the clean finding (0 probe drops), each as
+    REPORT.md computes them."""
+    section = _section(REPORT.read_text(), "Beyond the paper: (d)'s late drops (§7)")
+    flat = " ".join(section.split())
+    m = re.search(
+        rf"Starts (\d+) and (\d+), from which no \(d\) network got away at any test: the draws "
+        rf"hit them (\d+) times in (\d+) \(seed × test\), against ({NUM}) with a uniform draw, "
+        rf"and (\d+) of those \d+ tests were drops\. Of observed − expected over tests 1–50, "
+        rf"({NUM}) drops in all 5 seeds together, ({NUM}) fall at those starts",
+        flat,
+    )
+    assert m, "REPORT.md's drop section lacks its reading of the draws"
+    a, b, hits, draws, expected, dropped, gap, gap_at = m.groups()
+    assert (a, b) == ("9", "21") and hits == dropped
+    probe = re.search(r"dropped in (\d+) of the (\d+) tests", flat)
+    assert probe and probe.group(2) == draws
+    readme = _flat(README)
+    assert "observed − expected has mean 0" in readme
+    assert f"{hits} times in {draws} against {expected} expected" in readme
+    assert (
+        f"({_thousands_or_float(gap_at)} of observed − expected's {_thousands_or_float(gap)} drops"
+        in readme
+    )
+    assert f"the probe's mean dropped in {probe.group(1)} of (d)'s {probe.group(2)} tests" in readme
+    assert probe.group(1) == "0"
+
+
+def _experiment2_rows(study: Path) -> dict[tuple[str, str], dict[str, str]]:
+    """A STUDY.md's "Experiment 2 in every cell" table: (cell, method) -> collisions, share,
+    verdict."""
+    section = _section(study.read_text(), "Experiment 2 in every cell")
+    out = {}
+    for line in section.splitlines():
+        c = _cells(line)
+        if line.startswith("| `") and len(c) == 7:
+            out[(c[0].strip("`"), c[1])] = {
+                "collisions": c[2],
+                "share": c[4].split()[0],
+                "verdict": c[5].strip("*"),
+            }
+    return out
+
+
+def test_the_studies_readme_says_what_the_center_line_does() -> None:
+    """The camera study's collision-free shares: the line moves them by 0.01–0.03 under our
+    camera, and (b)'s from 0.65 to 0.47 (supported -> inconclusive) under the Webots camera."""
+    rows = _experiment2_rows(STUDIES / "camera/STUDY.md")
+
+    def free(cell: str, method: str) -> float:
+        hit, total = map(int, rows[(cell, method)]["collisions"].split("/"))
+        return 1 - hit / total  # every seed drives every start once: the mean over seeds
+
+    line = {
+        (cam, m): abs(free(f"camera-{cam}_line-on", m) - free(f"camera-{cam}_line-off", m))
+        for cam in ("ours", "webots")
+        for m in ("method-a", "method-b")
+    }
+    ours = sorted(round(line[("ours", m)], 2) for m in ("method-a", "method-b"))
+    text = _flat(STUDIES / "README.md")
+    assert f"The line moves the shares by {ours[0]:.2f}–{ours[1]:.2f} under ours" in text
+    camera = _flat(REPO / "docs/choices/camera.md")
+    assert f"The line moves the shares by {ours[0]:.2f}–{ours[1]:.2f} under ours" in camera
+    b_shares = [rows[(f"camera-webots_line-{x}", "method-b")]["share"] for x in ("off", "on")]
+    assert "(b)'s from {} (no line) to {} (line)".format(*b_shares) in camera
+    for m, letter in (("method-b", "b"), ("method-a", "a")):
+        off, on = (rows[(f"camera-webots_line-{x}", m)] for x in ("off", "on"))
+        quoted = f"({letter})'s from {off['share']}"
+        assert f"{quoted} (no line)" in text or f"{quoted} to {on['share']}" in text, m
+        assert f"to {on['share']}" in text, m
+    b_off, b_on = (rows[(f"camera-webots_line-{x}", "method-b")] for x in ("off", "on"))
+    assert (b_off["verdict"], b_on["verdict"]) == ("supported", "inconclusive")
+    assert f'its verdict from "{b_off["verdict"]}" to "{b_on["verdict"]}"' in text
+    a_off, a_on = (rows[(f"camera-webots_line-{x}", "method-a")] for x in ("off", "on"))
+    assert f'("{a_off["verdict"]}" to "{a_on["verdict"]}")' in text
+    # and the camera's own effect: ours against Webots, with the line and without it
+    moves = {
+        (m, x): free(f"camera-ours_line-{x}", m) - free(f"camera-webots_line-{x}", m)
+        for m in ("method-a", "method-b")
+        for x in ("on", "off")
+    }
+    assert (
+        f"(b)'s share by {moves[('method-b', 'on')]:.2f} with the line and "
+        f"{moves[('method-b', 'off')]:.2f} without it, (a)'s by {moves[('method-a', 'on')]:.2f} "
+        f"and {moves[('method-a', 'off')]:.2f}"
+    ) in text
+    assert "hardly does" not in text
+
+
+def test_the_reference_readme_says_which_claims_it_cannot_judge() -> None:
+    """C5–C7 rest on files the quick references do not publish: the README says so, and they
+    are indeed not there."""
+    text = _flat(REFERENCE / "README.md")
+    assert "Every claim gets the same verdict" not in text
+    assert "Only C1–C4 can be judged from what is published here" in text
+    for pattern in ("eval-*.csv", "trajectories.csv*", "target.pt"):
+        assert not list(REFERENCE.rglob(pattern)), pattern
+
+
+def test_the_beyond_methods_rows_that_repeat_runs_read_n_a() -> None:
+    """REPORT.md marks (f) ≈ (d) over tests 1–20 and (g) − (b) as identities, and the files
+    agree: (f) repeats (d) through test ps_until_test, and (g)'s reuse never fired."""
+    from dqnrobot.analysis.results import repeated_tests
+
+    runs = [r for r in require_runs(REPO / "results/paper", True)]
+    evals = load_evals(runs)
+    ps = {int(r.config["ps_until_test"]) for r in runs if r.method == "method-f"}
+    assert ps == {20}
+    assert set(repeated_tests(evals, None, "method-f", "method-d").values()) == ps
+    assert set(repeated_tests(evals, None, "method-g", "method-b").values()) == {50}
+    assert not evals.loc[evals["method"] == "method-g", "reuse_fired"].any()
+    report = REPORT.read_text()
+    for row in ("| (f) keeps (d)'s early gain: (f) ≈ (d) | 1–20 |", "| (g) learns better than (b)"):
+        line = next(s for s in report.splitlines() if s.startswith(row))
+        assert "**n/a: the same runs over these tests**" in line, row
+    assert 'REPORT.md marks those rows "n/a: the same runs over these tests"' in _flat(README)
+
+
+# --- the README's timings table ------------------------------------------------------------------
+
+#: A row of the timings table is one command on one CPU kind: no history.
+TIMING_ROW_CHARS = 200
+
+
+def test_the_timings_table_has_one_short_row_per_command_and_cpu() -> None:
+    rows = _marked_table(README, "timings")
+    lines = [
+        s
+        for s in README.read_text().splitlines()
+        if s.startswith("| `make") or s.startswith("| any")
+    ]
+    assert lines and all(len(s) <= TIMING_ROW_CHARS for s in lines), max(lines, key=len)
+    body = [c for k, c in rows.items() if k not in ("command", "---")]
+    assert all(len(c) == 4 for c in body)
+    pairs = [(c[0], c[1]) for c in body]
+    assert len(pairs) == len(set(pairs)), "one row per command and CPU kind"
+    kinds = {c[1] for c in body}
+    # the CPU kinds are named by what decides the engine, not by the vendor alone
+    assert all(":" in k or k == "aarch64" for k in kinds), kinds
+    # the history lives in speed.md
+    assert "## The README's timings, in full" in (REPO / "docs/choices/speed.md").read_text()
+
+
+# --- module paths, README sections and SPEC sections ---------------------------------------------
+
+#: A module or source path, anywhere in the text (prose too), e.g. dqnrobot/agent/learner.py.
+MODULE_PATH = re.compile(r"(?<![\w./<-])((?:[\w-]+/)+[\w-]+\.(?:py|cpp|h|toml))\b")
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(REPO)))
+def test_every_module_path_named_exists(doc: Path) -> None:
+    """Every ``dir/…/name.py`` (``.cpp``, ``.h``, ``.toml``) a doc names, in prose as in code, is
+    a file of the repository (relative to its root or to one of ``BASES``)."""
+    text = doc.read_text()
+    missing = sorted(
+        {
+            p
+            for p in MODULE_PATH.findall(text)
+            if not p.startswith(("results/", "tmp/"))
+            and not any((REPO / base / p).exists() for base in BASES)
+            and not (doc.parent / p).exists()
+        }
+    )
+    assert not missing, f"{doc.name} names module paths that do not exist: {missing}"
+
+
+def _readme_headings() -> set[str]:
+    return {s[3:].strip() for s in README.read_text().splitlines() if s.startswith("## ")}
+
+
+def test_every_readme_section_named_exists() -> None:
+    """README "X" / README, "X" / the README's "X": X is one of the README's sections."""
+    headings = _readme_headings()
+    wrong = []
+    for doc in [*DOCS, *QUOTING]:
+        text = " ".join(doc.read_text().split())
+        for name in re.findall(r"README(?:'s|,)? \"([^\"]+)\"", text):
+            if name not in headings:
+                wrong.append(f"{doc.name}: {name}")
+    assert not wrong, f"README sections that do not exist: {wrong}"
+
+
+SPEC_MD = REPO.parent / "shared/SPEC.md"
+
+
+def test_spec_citations_resolve_in_the_repository() -> None:
+    """Code and docs cite "SPEC §1" to "§3" only; docs/spec.md holds each, and its quote of §3 is
+    the specification's where SPEC.md is beside the checkout."""
+    cited = set()
+    for path in [*REPO.glob("dqnrobot/**/*.py"), *REPO.glob("tests/*.py"), *DOCS]:
+        cited |= set(re.findall(r"SPEC §(\d+)", path.read_text()))
+    assert cited <= {"1", "2", "3"}, cited
+    spec = (REPO / "docs/spec.md").read_text()
+    quoted = re.findall(r"^- (C\d): (.+?)(?=\n- C\d:|\n\n)", spec, flags=re.M | re.S)
+    assert [k for k, _ in quoted] == [f"C{i}" for i in range(1, 8)]
+    if SPEC_MD.is_file():
+        source = " ".join(SPEC_MD.read_text().split())
+        for key, claim in quoted:
+            assert f"- {key}: {' '.join(claim.split())}" in source, key
+    assert "[SPEC §3](docs/spec.md)" in README.read_text()
+
+
+def test_the_lowest_probe_ratios_are_reports() -> None:
+    """method-g's rule never fired: the lowest ratio per seed the docs quote is REPORT.md's."""
+    flat = " ".join(REPORT.read_text().split())
+    m = re.search(
+        rf"Best-target reuse fired in none of the (\d+) \(g\) runs\..*?: ({NUM})–({NUM}), never "
+        rf"below ({NUM})\. .*?a `reuse_threshold` of at least ({NUM})",
+        flat,
+    )
+    assert m, "REPORT.md's method-g section lacks the ratio that explains why reuse never fired"
+    runs, lo, hi, threshold, needed = m.groups()
+    assert (runs, threshold) == ("5", "0.30") and float(lo) > float(threshold)
+    for doc in (REPO / "docs/choices/study.md", REPO / "results/paper/README.md"):
+        assert f"per seed, {lo}–{hi}" in _flat(doc) or f"per seed {lo}–{hi}" in _flat(doc), doc
+    assert f"a `reuse_threshold` of at least {needed}" in _flat(REPO / "docs/choices/study.md")
+
+
+def test_world_md_quotes_the_era_wheels_motion_as_measured() -> None:
+    """docs/choices/world.md's table of the era's wheels (slip 0.1) on the open floor is what
+    dqnrobot.analysis.worlds.action_spread measures for the world study's "era" level."""
+    from dqnrobot.analysis.worlds import STUDY_WORLDS, action_spread
+
+    era = dict(STUDY_WORLDS)["era"]
+    rows = _marked_table(REPO / "docs" / "choices" / "world.md", "era-spread")
+    measured = action_spread(era, 400)
+    assert set(rows) - {"action", "---"} == set(measured)
+    for action, m in measured.items():
+        travel = f"{m['travel_mean_cm']:.2f} ± {m['travel_sd_cm']:.2f}"
+        turn = f"{m['turn_mean_deg']:.2f} ± {m['turn_sd_deg']:.2f}"
+        assert rows[action][1:] == [travel, turn], action
+
+
+def test_readme_quotes_the_worlds_likeness_as_measured() -> None:
+    """The README's two numbers of how alike the worlds are: the share of pixels of the same
+    class from the 8's test starts (mount body, the Webots preset) and the largest sensor
+    difference, as dqnrobot.analysis.worlds measures them."""
+    from dqnrobot.analysis.worlds import frames_side_by_side, sensors_side_by_side
+
+    text = " ".join(README.read_text().split())
+    agreement = frames_side_by_side(track="figure8", mount="body")["agreement"]
+    sensors = sensors_side_by_side(track="figure8")["max_difference"]
+    assert f"agree in {100 * agreement:.1f} % of their pixels' classes" in text
+    assert f"distance sensors within {1000 * sensors:.2f} mm" in text

@@ -12,7 +12,7 @@ import torch
 from dqnrobot.agent.engine import checks, cpu, kernels
 from dqnrobot.agent.learner import DQNLearner
 from dqnrobot.agent.network import QNetwork
-from dqnrobot.bench.train import _random_memory
+from dqnrobot.bench.yardstick import random_memory
 from dqnrobot.config import Config, load_config
 
 amx_only = pytest.mark.skipif(
@@ -46,7 +46,7 @@ def test_by_hand_trains_like_autograd_bit_for_bit(
         load_config("method-d", overrides=["precision='bf16'"]), loss=loss, double_dqn=double_dqn
     )
     hand, auto = _pair(config, monkeypatch)
-    memory = _random_memory(2_000, 600)
+    memory = random_memory(2_000, 600)
     probe = memory.sample(8).obs
     rng_hand, rng_auto = np.random.default_rng(0), np.random.default_rng(0)
     for i in range(150):

@@ -294,11 +294,11 @@ rmsprop_only = pytest.mark.skipif(
 @pytest.mark.parametrize("by_hand", [True, False])
 def test_one_pass_rmsprop_is_torchs_step_bit_for_bit(monkeypatch, by_hand: bool) -> None:
     from dqnrobot.agent.learner import DQNLearner
-    from dqnrobot.bench.train import _random_memory
+    from dqnrobot.bench.yardstick import random_memory
     from dqnrobot.config import load_config
 
     monkeypatch.setattr(cpu, "BY_HAND", by_hand)
-    memory = _random_memory(400, 400)
+    memory = random_memory(400, 400)
     batches = [memory.sample(32) for _ in range(60)]
     passed = checks.check_results()
     runs = []

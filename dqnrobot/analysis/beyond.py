@@ -12,6 +12,7 @@ and margin (:mod:`.claims`) on the probe where every compared run has one. The r
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -27,6 +28,7 @@ from dqnrobot.analysis.claims import (
     fmt,
     fmt_ci,
     late_window,
+    same_runs,
 )
 from dqnrobot.analysis.results import (
     load_evals,
@@ -34,6 +36,7 @@ from dqnrobot.analysis.results import (
     method_label,
     methods_of,
     probe_scores,
+    repeated_tests,
     reversal_starts,
 )
 from dqnrobot.analysis.starts import (
@@ -41,6 +44,7 @@ from dqnrobot.analysis.starts import (
     PAPER_DROP_AFTER,
     STARTS_FIGURE,
     drop_windows,
+    drops,
     escaped,
     run_drops,
     start_matrix,
@@ -172,6 +176,24 @@ def starts_section(runs: list[Run], figure: bool) -> list[str]:
         "",
     ]
     ev = load_evals(runs)
+    methods = methods_of(runs)
+    copies = [
+        (m, z)
+        for i, m in enumerate(methods)
+        for z in methods[:i]
+        if same_runs(ev, probe, m, z, None)
+    ]
+    if copies:
+        lines += [
+            "Rows that are the same runs: "
+            + "; ".join(
+                f"every {_short(m)} run repeats the {_short(z)} run of its seed row for row "
+                "(evals.csv and the probe, the clock aside), so their rows are one measurement"
+                for m, z in copies
+            )
+            + ".",
+            "",
+        ]
     if not ev.empty:
         per_seed = ev.pivot_table(
             index=["seed", "test_number"], columns="method", values="start_index"
@@ -200,6 +222,114 @@ def starts_section(runs: list[Run], figure: bool) -> list[str]:
 
 
 # --- (d)'s late drops --------------------------------------------------------------------------
+
+
+def never_escaped(probe: pd.DataFrame) -> tuple[int, ...]:
+    """The test starts from which no probe run got away (:func:`.starts.escaped`) at any test."""
+    e = probe.assign(escaped=escaped(probe)).groupby("start_index")["escaped"].any()
+    return tuple(int(i) for i, v in e.items() if not v)
+
+
+@dataclass(frozen=True)
+class DrawLuck:
+    """How the one-start draws fell on some starts, and what that makes of observed − expected
+    drops (sums over the seeds' tests in the windows).
+
+    Attributes:
+        starts: the starts looked at (those no network got away from).
+        hits: draws that fell on them.
+        dropped: those of them that were one-start drops.
+        draws: all draws (seed × test).
+        expected_hits: ``draws`` x their share of the starts: a uniform draw's count.
+        gap: observed − expected drops, all starts.
+        gap_at: the part of ``gap`` at ``starts`` (drops at draws there minus the share of the
+            expected drops they contribute).
+    """
+
+    starts: tuple[int, ...]
+    hits: int
+    dropped: int
+    draws: int
+    expected_hits: float
+    gap: float
+    gap_at: float
+
+
+def draw_luck(
+    evals: pd.DataFrame,
+    probe: pd.DataFrame,
+    starts: tuple[int, ...],
+    windows: list[tuple[int, int]],
+) -> DrawLuck:
+    """:class:`DrawLuck` of the runs in ``evals`` (one method) over the tests in ``windows``.
+
+    Per test, the expected drops are the share of the starts from which that test's network
+    would have dropped (:func:`.starts.drop_chance`); the part of it at ``starts`` is their
+    count among those over the number of starts, and the observed part at ``starts`` the drops
+    at tests that drew one of them. Under uniform, independent draws both parts have mean 0.
+    """
+    hits = dropped = draws = 0
+    gap = gap_at = 0.0
+    n_starts = int(probe["start_index"].nunique())
+    for seed, ev in evals.groupby("seed"):
+        ev = ev.sort_values("test_number")
+        tests = ev["test_number"].to_numpy(dtype=int)
+        mat = start_matrix(probe, str(ev["method"].iloc[0]), int(seed)).loc[tests]
+        r = ev["reward"].to_numpy(dtype=float)
+        would = np.zeros(mat.shape, dtype=bool)
+        if len(r) > 1:
+            best = np.maximum.accumulate(r)[:-1]
+            would[1:] = mat.to_numpy(dtype=float)[1:] < DROP_SHARE * best[:, None]
+        cols = [list(mat.columns).index(i) for i in starts if i in mat.columns]
+        w = np.any([(tests >= a) & (tests <= b) for a, b in windows], axis=0)
+        at = np.isin(ev["start_index"].to_numpy(dtype=int), starts)
+        observed = drops(r)
+        hits += int(at[w].sum())
+        dropped += int((observed & at)[w].sum())
+        draws += int(w.sum())
+        gap += float(observed[w].sum() - would[w].mean(axis=1).sum())
+        gap_at += float((observed & at)[w].sum() - would[w][:, cols].sum() / n_starts)
+    share = len(starts) / n_starts if n_starts else float("nan")
+    return DrawLuck(starts, hits, dropped, draws, draws * share, gap, gap_at)
+
+
+def _luck_lines(
+    evals: pd.DataFrame,
+    probe: pd.DataFrame,
+    windows: list[tuple[int, int]],
+    n: int,
+    probe_drops: int,
+    tests: int,
+) -> list[str]:
+    """What the start draws make of observed − expected: the null holds by construction, so a
+    CI below 0 is how the draws fell on the starts no network escapes."""
+    never = never_escaped(probe)
+    if not never:
+        return []
+    named = " and ".join(
+        [", ".join(map(str, never[:-1])), str(never[-1])] if len(never) > 1 else [str(never[0])]
+    )
+    whole, late = draw_luck(evals, probe, never, [(1, n)]), draw_luck(evals, probe, never, windows)
+    wtext = " and ".join(f"{a}–{b}" for a, b in windows)
+    seeds = evals["seed"].nunique()
+    return [
+        "What the verdict rests on: the start of each one-start test is drawn uniformly by a "
+        "generator of its own, independent of the network, so observed − expected has mean 0 "
+        "by construction and an interval below 0 reports how the draws fell, not fewer drops "
+        f"than chance. Starts {named}, from which no {_short(DROP_METHOD)} network got away at "
+        f"any test: the draws hit them {whole.hits} times in {whole.draws} (seed × test), "
+        f"against {fmt(whole.expected_hits, 1)} with a uniform draw, and {whole.dropped} of "
+        f"those {whole.hits} tests were drops. Of observed − expected over tests 1–{n}, "
+        f"{fmt(whole.gap, 1)} drops in all "
+        f"{seeds} seeds together, {fmt(whole.gap_at, 1)} fall at those starts and "
+        f"{fmt(whole.gap - whole.gap_at, 1)} at the others; over tests {wtext}, "
+        f"{fmt(late.gap_at, 1)} of {fmt(late.gap, 1)} ({late.hits} of {late.draws} draws "
+        f"there, {fmt(late.expected_hits, 1)} expected). The clean finding is the probe's: its "
+        "mean "
+        f"over the starts that need no reversing dropped in {probe_drops} of the {tests} "
+        "tests.",
+        "",
+    ]
 
 
 def drops_section(runs: list[Run]) -> list[str]:
@@ -274,6 +404,10 @@ def drops_section(runs: list[Run]) -> list[str]:
         total, seeds = sum(int(h.sum()) for h in hits), sum(bool(h.any()) for h in hits)
         parts.append(f"{name} {total} (in {seeds} of {len(hits)} seeds)")
     lines += ["", f"Drops in tests {wtext}: {'; '.join(parts)}.", ""]
+    probe_drops = sum(int(d.probe.sum()) for d in per_run.values())
+    tests = sum(len(d.tests) for d in per_run.values())
+    ev = evals[evals["seed"].isin(list(per_run))]
+    lines += _luck_lines(ev, probe, windows, n, probe_drops, tests)
     return lines
 
 
@@ -284,40 +418,66 @@ F, G = "method-f", "method-g"
 B, C, D = "method-b", "method-c", "method-d"
 
 
-def _shared_tests_line(
-    runs: list[Run], method: str, base: str, until: str = "until the switch"
-) -> list[str]:
-    """A line saying over how many first tests each seed's ``method`` run repeats the ``base``
-    run of the same seed row for row (evals.csv, wall times aside): (f) is (d) until Profit
-    Sharing switches off, (g) is (b) until its reuse first fires, so those tests are one
-    measurement, not two.
+class Identities:
+    """Which methods' runs repeat which, test by test (:func:`.results.repeated_tests`, from the
+    files: evals.csv and the probe, the clock aside), for the section's comparisons.
 
     Args:
         runs: the analysed runs.
-        method: the method that repeats ``base`` for a while.
-        base: the method it repeats.
-        until: what ends the repetition, as the line says it.
+        evals: :func:`.results.load_evals` of them.
+        probe: :func:`.results.load_probe` of them, or None.
     """
-    by_key = {(r.method, r.seed): r for r in runs}
-    shared = {}
-    for (m, seed), run in sorted(by_key.items()):
-        other = by_key.get((base, seed))
-        if m != method or other is None:
-            continue
-        a, b = (pd.read_csv(r.path / "evals.csv").drop(columns="wall_time") for r in (run, other))
-        rows = min(len(a), len(b))
-        same = (a.iloc[:rows].to_numpy() == b.iloc[:rows].to_numpy()).all(axis=1)
-        shared[seed] = int(rows if same.all() else np.argmin(same))
-    if not shared:
-        return []
-    per_seed = ", ".join(f"seed {k}: tests 1–{t}" for k, t in shared.items())
-    return [
-        f"Each {_short(method)} run repeats the {_short(base)} run of its seed row for row "
-        f"(evals.csv, wall times aside) {until} ({per_seed}): over those tests the "
-        f"{_short(method)} − {_short(base)} rows compare {_short(base)}'s runs with copies of "
-        "some of them, one measurement, not two.",
-        "",
-    ]
+
+    def __init__(self, runs: list[Run], evals: pd.DataFrame, probe: pd.DataFrame | None) -> None:
+        self.runs, self.evals, self.probe = runs, evals, probe
+        self._shared: dict[tuple[str, str], dict[int, int]] = {}
+
+    def shared(self, x: str, y: str) -> dict[int, int]:
+        """{seed: first tests the run of ``x`` repeats the ``y`` run of that seed}."""
+        if (x, y) not in self._shared:
+            self._shared[(x, y)] = repeated_tests(self.evals, self.probe, x, y)
+        return self._shared[(x, y)]
+
+    def same(self, x: str, y: str, window: tuple[int, int] | None) -> bool:
+        """Whether ``x``'s and ``y``'s runs are the same runs over ``window``
+        (:func:`.claims.same_runs`)."""
+        return same_runs(self.evals, self.probe, x, y, window)
+
+    def fired(self, method: str) -> dict[int, int]:
+        """{seed: best-target reuses} of ``method``'s runs (evals.csv's ``reuse_fired``)."""
+        d = self.evals[self.evals["method"] == method]
+        return {int(k): int(v) for k, v in d.groupby("seed")["reuse_fired"].sum().items()}
+
+    def config(self, method: str) -> dict[str, Any]:
+        """The config of ``method``'s first run."""
+        return next((r.config for r in self.runs if r.method == method), {})
+
+    def why(self, x: str, y: str) -> str:
+        """Why the runs of ``x`` repeat those of ``y``, from their configs and files."""
+        cx, cy = self.config(x), self.config(y)
+        keys = sorted(k for k in cx.keys() | cy.keys() if cx.get(k) != cy.get(k))
+        diff = " and ".join(f"`{k}` ({cx.get(k)} against {cy.get(k)})" for k in keys)
+        text = f"{_short(x)}'s config differs from {_short(y)}'s only in {diff}"
+        reuse_keys = {"best_target_reuse", "reuse_measure", "reuse_threshold"}
+        if keys == ["ps_until_test"]:
+            text += (
+                f": Profit Sharing acts as in {_short(y)} until it switches off after test "
+                f"{cx.get('ps_until_test')}, so the runs can part only after that test"
+            )
+        elif set(keys) <= reuse_keys and not any(self.fired(x).values()):
+            text += (
+                f": best-target reuse never fired in a {_short(x)} run (evals.csv's "
+                "`reuse_fired`), and a reuse that never fires changes nothing"
+            )
+        return text
+
+    def repeats_line(self, x: str, y: str) -> str:
+        """Over which first tests each seed's ``x`` run repeats its ``y`` run."""
+        shared = self.shared(x, y)
+        if len(set(shared.values())) == 1:
+            n = next(iter(shared.values()))
+            return f"tests 1–{n} (all {len(shared)} seeds)"
+        return ", ".join(f"seed {k}: tests 1–{t}" for k, t in shared.items())
 
 
 def _short(method: str) -> str:
@@ -367,26 +527,67 @@ def _window_text(window: tuple[int, int] | None, n: int) -> str:
     return f"1–{n} (all)" if window is None else f"{window[0]}–{window[1]}"
 
 
+#: A pair of methods over a window -> the claim that compares them, for a row whose X repeats
+#: another method's runs: (d) − (c) early is C3, late C4, (c) − (b) over the whole run C2.
+Window = tuple[int, int] | None
+
+
+def _claim_pairs(
+    early: tuple[int, int], late: tuple[int, int]
+) -> dict[tuple[str, str, Window], str]:
+    return {(D, C, early): "C3", (D, C, late): "C4", (C, B, None): "C2"}
+
+
+def _identity(
+    h: Hypothesis, ids: Identities, claims_of: dict[tuple[str, str, Window], str]
+) -> tuple[str, str] | None:
+    """(verdict cell, reason) where ``h`` compares runs with themselves: X's runs are Y's over
+    its tests ("n/a: the same runs over these tests"), or another method's, so the row repeats
+    that method's comparison with Y; None where it compares runs that differ."""
+    if ids.same(h.x, h.y, h.window):
+        return stats.SAME_RUNS, ids.why(h.x, h.y)
+    for z in (B, C, D):
+        if z in (h.x, h.y) or not ids.same(h.x, z, h.window):
+            continue
+        claim = claims_of.get((z, h.y, h.window))
+        turned = claims_of.get((h.y, z, h.window))
+        named = f", {claim}" if claim else f", {turned} with its sign turned" if turned else ""
+        return (
+            f"n/a: the same runs as {_short(z)} − {_short(h.y)} over these tests{named}",
+            ids.why(h.x, z),
+        )
+    return None
+
+
 def _hypotheses_table(
     hyps: list[Hypothesis],
     scores: pd.DataFrame,
     evals: pd.DataFrame | None,
     margin: float,
     n: int,
+    ids: Identities,
+    claims_of: dict[tuple[str, str, Window], str],
 ) -> list[str]:
-    """The rows of one set of hypotheses; ``evals``: the paper's one-start measure beside the
-    probe's (None where the section rests on the one-start measure itself)."""
+    """The rows of one set of hypotheses, then why each row marked n/a is an identity;
+    ``evals``: the paper's one-start measure beside the probe's (None where the section rests on
+    the one-start measure itself)."""
     lines = [
         "| hypothesis | tests | statistic | rule | estimate | 95 % CI | P(X > Y) | means X; Y "
         "| seeds | verdict | the paper's one-start measure |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    notes: dict[tuple[str, str, Window], list[str]] = {}
     for h in hyps:
         c, verdict, sx, sy = _compare(scores, h, margin)
+        identity = _identity(h, ids, claims_of)
         paper = "(the measure itself)"
         if evals is not None:
             p, pv, _, _ = _compare(evals, h, margin)
+            pv = "n/a" if identity else pv
             paper = f"{fmt(p.estimate)}, CI {fmt_ci(p.ci)}, P = {fmt(p.p_improvement, 2)} -> {pv}"
+        if identity:
+            verdict = identity[0]
+            notes.setdefault((h.x, identity_base(h, ids), h.window), []).append(f'"{h.text}"')
         rule = "equivalence (C4's)" if h.kind == "equivalence" else "superiority (C1–C3's)"
         lines.append(
             f"| {h.text} | {_window_text(h.window, n)} | {_short(h.x)} − {_short(h.y)} | {rule} | "
@@ -394,11 +595,34 @@ def _hypotheses_table(
             f"{fmt(c.mean_x)}; {fmt(c.mean_y)} | {_seeds(sx)} vs {_seeds(sy)} | **{verdict}** | "
             f"{paper} |"
         )
+    if notes:
+        lines += [
+            "",
+            "The rows marked n/a compare runs with themselves: over their tests one side's runs "
+            "repeat the other's (or, where the row names another comparison, that method's) row "
+            "for row, in evals.csv and the probe, the clock aside. They are true by "
+            "construction, not findings:",
+            "",
+        ]
+        for (x, base, window), texts in notes.items():
+            lines.append(
+                f"- {' and '.join(texts)}, tests {_window_text(window, n)}: every {_short(x)} run "
+                f"repeats the {_short(base)} run of its seed over {ids.repeats_line(x, base)}; "
+                f"{ids.why(x, base)}."
+            )
     return lines
 
 
-def _reuse_lines(evals: pd.DataFrame, n: int) -> list[str]:
-    """Best-target reuses per run (evals.csv's ``reuse_fired``) of (c) and (g), and (c) − (g)."""
+def identity_base(h: Hypothesis, ids: Identities) -> str:
+    """The method whose runs ``h``'s X repeats over ``h``'s tests: Y, or another of (b)–(d)."""
+    if ids.same(h.x, h.y, h.window):
+        return h.y
+    return next((z for z in (B, C, D) if z != h.x and ids.same(h.x, z, h.window)), h.y)
+
+
+def _reuse_lines(evals: pd.DataFrame, n: int, ids: Identities) -> list[str]:
+    """Best-target reuses per run (evals.csv's ``reuse_fired``) of (c) and (g), and (c) − (g);
+    n/a where (g)'s runs are those of a method without best-target reuse."""
     counts = {
         m: {
             int(s): float(v)
@@ -417,6 +641,14 @@ def _reuse_lines(evals: pd.DataFrame, n: int) -> list[str]:
         lines.append(f"| {_label(m)} | {e.cell(1)} | {per} | {_seeds(e.seeds)} |")
     c = stats.compare(list(counts[C].values()), list(counts[G].values()))
     verdict = stats.superiority_verdict(c, margin)
+    without = [
+        z for z in (B,) if not ids.config(z).get("best_target_reuse") and ids.same(G, z, None)
+    ]
+    if without:
+        verdict = (
+            f"n/a: the same runs as {_short(without[0])}, which has no best-target reuse, so "
+            "(g)'s 0 reuses are (b)'s by construction"
+        )
     tests = {len(g) for _, g in evals[evals["method"].isin((C, G))].groupby(["method", "seed"])}
     lines += [
         "",
@@ -425,6 +657,68 @@ def _reuse_lines(evals: pd.DataFrame, n: int) -> list[str]:
         f"{_seeds(sorted(counts[C]))} vs {_seeds(sorted(counts[G]))}; superiority, margin "
         f"{fmt(margin, 0)} reuses = {SHARE_MARGIN:.0%} of the {n} tests as for C5's shares) -> "
         f"**{verdict}**. Tests per run: {', '.join(map(str, sorted(tests))) or 'none'}.",
+    ]
+    return lines
+
+
+def lowest_probe_ratios(scores: pd.DataFrame, method: str) -> dict[int, tuple[float, int]]:
+    """Per seed of ``method``: the lowest ratio of a test's score to the best score of the tests
+    before it (over the tests after a positive best), and the test where it was lowest. On the
+    probe's scores of method-g this is what its best-target reuse judged: it fires below
+    ``reuse_threshold`` (0.3), so a lowest ratio above it means the rule never fired.
+
+    Args:
+        scores: :func:`.results.probe_scores` (or evals) rows of the runs.
+        method: the method.
+    """
+    out = {}
+    for seed, g in scores[scores["method"] == method].groupby("seed"):
+        g = g.sort_values("test_number")
+        r = g["reward"].to_numpy(dtype=float)
+        best = np.maximum.accumulate(r)[:-1]
+        ok = best > 0
+        if len(r) < 2 or not ok.any():
+            continue
+        ratio = np.where(ok, r[1:] / np.where(ok, best, 1.0), np.inf)
+        i = int(np.argmin(ratio))
+        out[int(seed)] = (float(ratio[i]), int(g["test_number"].iloc[i + 1]))
+    return out
+
+
+def _never_fired_lines(scores: pd.DataFrame, ids: Identities, on_probe: bool) -> list[str]:
+    """Why (g)'s rule did or did not fire, and what a test of probe-judged reuse would need."""
+    fired = ids.fired(G)
+    threshold = float(ids.config(G).get("reuse_threshold", DROP_SHARE))
+    if any(fired.values()):
+        per = ", ".join(f"{s}: {v}" for s, v in fired.items())
+        return [f"Best-target reuse fired in (g)'s runs (per seed {per}).", ""]
+    if not on_probe:
+        return ["Best-target reuse never fired in a (g) run.", ""]
+    ratios = lowest_probe_ratios(scores, G)
+    if not ratios:
+        return ["Best-target reuse never fired in a (g) run.", ""]
+    lows = [v for v, _ in ratios.values()]
+    per = ", ".join(f"seed {s} {fmt(v, 2)} (test {t})" for s, (v, t) in ratios.items())
+    needed = np.floor(max(lows) * 100) / 100 + 0.01
+    same_b = ids.same(G, B, None)
+    lines = [
+        f"Best-target reuse fired in none of the {len(fired)} (g) runs. Its rule fires when a "
+        f"test's probe mean over the starts that need no reversing falls below "
+        f"{threshold:.0%} of the best before it; the lowest ratio of a test's probe mean to "
+        f"the best before it was, per seed, {per}: {fmt(min(lows), 2)}–{fmt(max(lows), 2)}, "
+        f"never below {fmt(threshold, 2)}."
+        + (
+            " So every (g) run is the (b) run of its seed, all its tests row for row, and the "
+            "rows above that compare (g) compare (b): probe-judged reuse was never tested."
+            if same_b
+            else ""
+        ),
+        "",
+        "A test of it needs runs in which the rule fires: a `reuse_threshold` of at least "
+        f"{fmt(needed, 2)} (above every seed's lowest ratio) makes each run fire at its first "
+        "test below the threshold, where it first parts from (b); trained as a method of its "
+        "own, its runs against (b) and (c) would then test reuse judged on the probe.",
+        "",
     ]
     return lines
 
@@ -453,7 +747,9 @@ def methods_section(runs: list[Run]) -> list[str]:
     evals = load_evals(runs)
     probed = probed_runs(runs)
     on_probe = len(probed) == len(runs)
-    scores = probe_scores(load_probe(runs)) if on_probe else evals
+    probe = load_probe(runs) if on_probe else None
+    scores = probe_scores(probe) if probe is not None else evals
+    ids = Identities(runs, evals, probe)
     beside = evals if on_probe else None
     measure = (
         "the probe's mean reward per test over the starts that need no reversing (probe.csv), "
@@ -499,9 +795,8 @@ def methods_section(runs: list[Run]) -> list[str]:
             "as such: it holds within the margin where (f) ≈ (c) or (f) > (c) is supported. "
             f"Margin {fmt(margin, 0)}.",
             "",
-            *_hypotheses_table(hyps, scores, beside, margin, n),
+            *_hypotheses_table(hyps, scores, beside, margin, n, ids, _claim_pairs(early, late)),
             "",
-            *_shared_tests_line(runs, F, D),
         ]
     else:
         lines += [f"No run of {F} is analysed.", ""]
@@ -519,13 +814,15 @@ def methods_section(runs: list[Run]) -> list[str]:
             "make best-target reuse pay, and does it stop (c)'s lock-on, reuse firing test "
             f"after test in a run? Margin {fmt(margin, 0)}.",
             "",
-            *_hypotheses_table(hyps, scores, beside, margin, n),
+            *_hypotheses_table(
+                hyps, scores, beside, margin, n, ids, _claim_pairs(early_window(n), late_window(n))
+            ),
             "",
             "How often best-target reuse fired (evals.csv's `reuse_fired`, one per test):",
             "",
-            *_reuse_lines(evals, n),
+            *_reuse_lines(evals, n, ids),
             "",
-            *_shared_tests_line(runs, G, B, "until its reuse first fires, if ever"),
+            *_never_fired_lines(scores, ids, on_probe),
         ]
     else:
         lines += [f"No run of {G} is analysed.", ""]

@@ -26,6 +26,7 @@ from dqnrobot.analysis.results import (
     load_trajectories,
     methods_of,
     probe_scores,
+    repeated_tests,
     require_runs,
     reversal_starts,
 )
@@ -167,6 +168,43 @@ def per_seed(
     if d.empty:
         return np.array([])
     return d.groupby("seed")[column].agg(how).astype(float).to_numpy()
+
+
+def same_runs(
+    evals: pd.DataFrame,
+    probe: pd.DataFrame | None,
+    x: str,
+    y: str,
+    window: tuple[int, int] | None,
+) -> bool:
+    """Whether the runs of ``x`` and of ``y`` are the same runs over the tests of ``window``:
+    the same seeds on both sides, and each run of ``x`` repeating the ``y`` run of its seed row
+    for row (:func:`.results.repeated_tests`) through the window's last test (the whole run with
+    None). Read from the files, not from the methods' names.
+
+    Args:
+        evals: :func:`.results.load_evals` of the runs.
+        probe: :func:`.results.load_probe` of the runs, or None.
+        x: one method.
+        y: the other.
+        window: test numbers (first, last), or None for every test.
+    """
+    sx = set(evals.loc[evals["method"] == x, "seed"])
+    sy = set(evals.loc[evals["method"] == y, "seed"])
+    if not sx or sx != sy or x == y:
+        return False
+    shared = repeated_tests(evals, probe, x, y)
+    for seed in sx:
+        nx, ny = (
+            int(evals.loc[(evals["method"] == m) & (evals["seed"] == seed), "test_number"].max())
+            for m in (x, y)
+        )
+        if window is None and nx != ny:
+            return False
+        last = max(nx, ny) if window is None else min(window[1], max(nx, ny))
+        if shared.get(int(seed), 0) < last:
+            return False
+    return True
 
 
 # --- the claims --------------------------------------------------------------------------------
@@ -519,7 +557,7 @@ def claim_c7(results: Path, runs: list[Run], evals: pd.DataFrame) -> Claim:
     return claim
 
 
-def _paper_probe(runs: list[Run]) -> pd.DataFrame | None:
+def paper_probe(runs: list[Run]) -> pd.DataFrame | None:
     """The probe rows of the runs of (a)–(d) when every one of them has a probe.csv, else None."""
     paper_runs = [r for r in runs if r.method in (A, B, C, D)]
     if paper_runs and all(r.file("probe.csv").is_file() for r in paper_runs):
@@ -530,7 +568,7 @@ def _paper_probe(runs: list[Run]) -> pd.DataFrame | None:
 def scores_per_test(runs: list[Run], evals: pd.DataFrame) -> tuple[pd.DataFrame, str]:
     """(per-test scores, measure): the probe's where every run of (a)–(d) has one (low noise),
     else the paper's one test run per test."""
-    probe = _paper_probe(runs)
+    probe = paper_probe(runs)
     if probe is not None:
         return probe_scores(probe), "probe"
     return evals, "one start"
@@ -566,13 +604,15 @@ def evaluate_claims(results: Path, finished: bool = False) -> list[Claim]:
     runs = require_runs(results, finished)
     evals = load_evals(runs)
     traj = load_trajectories(runs)
-    probe = _paper_probe(runs)
+    probe = paper_probe(runs)
     scores, measure = (probe_scores(probe), "probe") if probe is not None else (evals, "one start")
 
     def on_tests(make: Callable[[pd.DataFrame, list[Run]], Claim]) -> Callable[[], Claim]:
         def claim() -> Claim:
             c = make(scores, runs)
             c.measure = measure
+            x, y = methods_needed(c.key)
+            same = same_runs(evals, probe, x, y, c.window)
             if probe is not None:
                 rev = reversal_reward_detail(probe, c.window)
                 if rev is not None:
@@ -581,7 +621,16 @@ def evaluate_claims(results: Path, finished: bool = False) -> list[Claim]:
                 c.details.append(
                     f"the paper's measure (one test run per test from a random start): "
                     f"{fmt(paper.estimate)} (95 % CI {fmt_ci(paper.ci)}, P = "
-                    f"{fmt(paper.p_improvement, 2)}) -> {paper.verdict}"
+                    f"{fmt(paper.p_improvement, 2)}) -> "
+                    + (stats.SAME_RUNS if same else paper.verdict)
+                )
+            if same:
+                c.verdict = stats.SAME_RUNS
+                c.details.insert(
+                    0,
+                    f"every {x} run repeats the {y} run of its seed row for row over these tests "
+                    "(evals.csv and the probe, the clock aside): the comparison is of runs with "
+                    "themselves, an identity, so it has no verdict",
                 )
             return c
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from dqnrobot.errors import DqnRobotError
@@ -215,6 +216,62 @@ def probe_scores(probe: pd.DataFrame) -> pd.DataFrame:
     out["reversal_reward"] = rev["reward"].mean()
     out["reversal_collided"] = rev["collided"].mean()
     return out.reset_index()
+
+
+#: The columns in which two runs of the same computation differ: the clock (evals.csv's
+#: ``wall_time``, probe.csv's ``seconds``), and what the readers add (the method, the seed).
+CLOCK_COLUMNS = ("wall_time", "seconds")
+_ADDED_COLUMNS = ("method", "seed", "test_number", "needs_reversal")
+
+
+def _same_per_test(table: pd.DataFrame, x: str, y: str) -> pd.Series:
+    """Per (seed, test_number) that either method has: whether the two runs' rows of that test
+    in ``table`` (a per-test log) are the same, their clock aside."""
+    keys = ["seed", "test_number"]
+    if table.duplicated(["method", *keys]).any():
+        keys.append("start_index")  # the probe: one row per start of a test
+    values = [c for c in table.columns if c not in (*CLOCK_COLUMNS, *_ADDED_COLUMNS, *keys)]
+    a, b = (table[table["method"] == m].set_index(keys)[values] for m in (x, y))
+    a, b = a.align(b, join="outer")
+    same = (a == b).all(axis=1)  # a row on one side only is NaN on the other: not the same
+    return same.groupby(level=["seed", "test_number"]).all()
+
+
+def repeated_tests(
+    evals: pd.DataFrame, probe: pd.DataFrame | None, x: str, y: str
+) -> dict[int, int]:
+    """Per seed that both methods ran: over how many first tests the run of ``x`` repeats the
+    run of ``y`` row for row, its clock aside (evals.csv and, where both runs have one,
+    probe.csv). Two methods whose configs differ in a switch that has not acted yet (Profit
+    Sharing switched off after test 20, a best-target reuse that never fires) compute the same
+    run up to then: a comparison over those tests compares a run with itself.
+
+    Args:
+        evals: :func:`load_evals` of the runs (with ``test_number``).
+        probe: :func:`load_probe` of the runs, or None.
+        x: one method.
+        y: the other.
+
+    Returns:
+        {seed: the number of first tests whose rows agree}, for the seeds both methods ran.
+    """
+    seeds = sorted(
+        set(evals.loc[evals["method"] == x, "seed"]) & set(evals.loc[evals["method"] == y, "seed"])
+    )
+    if not seeds:
+        return {}
+    same = _same_per_test(evals[evals["seed"].isin(seeds)], x, y)
+    if probe is not None and not probe.empty:
+        p = probe[probe["seed"].isin(seeds) & probe["method"].isin((x, y))]
+        both = [s for s in seeds if p.loc[p["seed"] == s, "method"].nunique() == 2]
+        if both:
+            on_probe = _same_per_test(p[p["seed"].isin(both)], x, y)
+            same = same & on_probe.reindex(same.index, fill_value=True)
+    out = {}
+    for seed in seeds:
+        per_test = same.xs(seed, level="seed").sort_index().to_numpy(dtype=bool)
+        out[int(seed)] = int(np.cumprod(per_test).sum())
+    return out
 
 
 def load_eval(results: Path, method: str, track: str) -> pd.DataFrame | None:

@@ -18,6 +18,9 @@ from scipy import stats
 SUPPORTED = "supported"
 NOT_SUPPORTED = "not supported"
 INCONCLUSIVE = "inconclusive"
+#: Instead of a verdict, where the two sides of a comparison are the same runs over its tests
+#: (one method's runs repeat the other's row for row: an identity, not a finding).
+SAME_RUNS = "n/a: the same runs over these tests"
 
 #: Fewer seeds than this on either side and no verdict is possible.
 MIN_SEEDS = 3

@@ -39,6 +39,7 @@ from dqnrobot.analysis.claims import (  # noqa: E402
     fmt,
     fmt_ci,
     methods_needed,
+    paper_probe,
     scores_per_test,
 )
 from dqnrobot.analysis.experiment2 import TEST_COURSE  # noqa: E402
@@ -49,6 +50,7 @@ from dqnrobot.analysis.results import (  # noqa: E402
     load_evals,
     method_label,
     methods_of,
+    repeated_tests,
     reversal_starts,
 )
 from dqnrobot.config import CAMERA_PRESETS  # noqa: E402
@@ -62,6 +64,7 @@ _VERDICT_COLOURS = {
     stats.NOT_SUPPORTED: "#e57373",
     stats.INCONCLUSIVE: "#bdbdbd",
     NOT_TESTED: "#ffffff",
+    stats.SAME_RUNS: "#90caf9",
 }
 CLAIM_KEYS = ("C1", "C2", "C3", "C4", "C5", "C6", "C7")
 
@@ -128,6 +131,38 @@ def _generalisation_rows(study: Study, study_out: Path) -> tuple[list[str], bool
                 )
             rows.append(f"| `{cell.name}` | {m} | " + " | ".join([*concave, eight]) + " |")
     return rows, any_eval
+
+
+def _repeat_rows(
+    study: Study, study_out: Path, claims: dict[str, dict[str, Claim | None]]
+) -> list[str]:
+    """Where a claim's two methods ran the same runs for a while (:func:`.results.repeated_tests`:
+    a (c) run can be its seed's (b) run until its best-target reuse first fires): per cell and
+    claim of C1–C4, how many of the claim's tests each seed's two runs share."""
+    rows = []
+    for cell in study.cells:
+        cell_dir = study_out / cell.name
+        runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
+        if not runs:
+            continue
+        evals = load_evals(runs)
+        probe = paper_probe(runs)
+        for key in CLAIM_KEYS[:4]:
+            c = claims[cell.name][key]
+            if c is None:
+                continue
+            x, y = methods_needed(key)
+            last = int(evals["test_number"].max())
+            first, end = c.window if c.window is not None else (1, last)
+            shared = repeated_tests(evals, probe, x, y)
+            inside = {s: max(0, min(n, end) - first + 1) for s, n in shared.items()}
+            if not any(inside.values()):
+                continue
+            per_seed = ", ".join(f"{s}: {n}" for s, n in inside.items())
+            rows.append(
+                f"| `{cell.name}` | {key} | ({y[-1]}), ({x[-1]}) | {first}–{end} | {per_seed} |"
+            )
+    return rows
 
 
 #: A run's keys that change what its camera sees.
@@ -231,6 +266,24 @@ def render_study(study: Study, study_out: Path) -> str:
         "",
         "—: the cell has no finished runs of every method the claim compares.",
         "",
+    ]
+    repeats = _repeat_rows(study, study_out, all_claims)
+    if repeats:
+        lines += [
+            "Runs that repeat each other: a run of one method that repeats the run of the same "
+            "seed of the other row for row (evals.csv and the probe, the clock aside) is one "
+            "measurement, not two, over the tests it repeats. A (c) run can repeat the (b) run of "
+            "its seed until its best-target reuse first fires (test 1 always: reuse acts only "
+            "after a test). Per seed, how many of the claim's tests the two runs share "
+            f'(a claim whose runs are the same over all its tests reads "{stats.SAME_RUNS}" '
+            "above):",
+            "",
+            "| cell | claim | methods | tests | tests the same, per seed |",
+            "|---|---|---|---|---|",
+            *repeats,
+            "",
+        ]
+    lines += [
         "## Scores per cell and method",
         "",
         "IQM (interquartile mean over seeds x tests) of each test's score, with a 95 % "
@@ -331,7 +384,12 @@ def plot_study(study: Study, study_out: Path) -> list[Path]:
     ax.set_xticks(np.arange(len(cells)) + 0.5, [c.name.replace("_", "\n") for c in cells])
     ax.set_yticks(np.arange(len(CLAIM_KEYS)) + 0.5, CLAIM_KEYS)
     ax.tick_params(axis="x", labelsize=6)
-    handles = [matplotlib.patches.Patch(color=v, label=k) for k, v in _VERDICT_COLOURS.items()]
+    shown = {c.verdict for cc in all_claims.values() for c in cc.values() if c is not None}
+    handles = [
+        matplotlib.patches.Patch(color=v, label=k)
+        for k, v in _VERDICT_COLOURS.items()
+        if k != stats.SAME_RUNS or k in shown
+    ]
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.set_title(f"study {study.name}: verdict per claim and cell (estimate inside)", fontsize=9)
     paths = [out_dir / "study_claims.png"]

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
 
 from dqnrobot.config import load_config
-from dqnrobot.errors import DqnRobotError
 from dqnrobot.env import RobotEnv
+from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment.envs import make_run_env
 from dqnrobot.world.sensors import read_sensors
 
@@ -98,8 +98,8 @@ def bench_3d(steps: int = 1000) -> dict[str, float]:
     env = make_run_env(load_config("method-d", overrides=["world=pybullet"]), 1000)
     out: dict[str, float] = {}
     out["env_steps_per_s"], out["env_steps_wall_per_s"], _ = _drive(env, steps, seed=0)
-    world = env.unwrapped.world
-    parts = bench_world(world, env.unwrapped.track.train_starts[0], steps)
+    robot = cast(RobotEnv, env.unwrapped)
+    parts = bench_world(robot.world, robot.track.train_starts[0], steps)
     out["world_steps_per_s"] = parts["steps_per_s"]
     for key in ("drive_ms", "sensors_ms", "frame_ms"):
         out[key] = parts[key]
