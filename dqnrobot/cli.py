@@ -32,6 +32,14 @@ ForceOpt = Annotated[
 BackendOpt = Annotated[str, typer.Option(help="'process' (local pool) or 'ray'.")]
 AddressOpt = Annotated[str | None, typer.Option(help="Ray cluster address (backend ray).")]
 ProgressOpt = Annotated[bool, typer.Option(help="Show progress bars.")]
+IgnoreMemoryOpt = Annotated[
+    bool,
+    typer.Option(
+        "--ignore-memory",
+        help="Train even where a run's estimated memory exceeds what is available "
+        "(and --jobs runs at a time even where they would not all fit).",
+    ),
+]
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
@@ -77,12 +85,22 @@ def run(
     backend: BackendOpt = "process",
     address: AddressOpt = None,
     progress: ProgressOpt = True,
+    tensorboard: Annotated[
+        bool,
+        typer.Option(
+            help="Also write each run's live curves for TensorBoard into its folder "
+            "(watch with `tensorboard --logdir OUT`); changes no bit of the runs."
+        ),
+    ] = False,
+    ignore_memory: IgnoreMemoryOpt = False,
 ) -> None:
     """Train methods for several seeds; finished runs are skipped, unfinished ones resume."""
-    from dqnrobot.experiment.runner import run_methods
+    from dqnrobot.experiment.runner import MAX_SEEDS, run_methods
 
     if seeds < 1:
         raise DqnRobotError(f"--seeds must be >= 1, got {seeds}")
+    if seeds > MAX_SEEDS:  # before its list of seeds is made
+        raise DqnRobotError(f"--seeds must be at most {MAX_SEEDS:,}, got {seeds:,}")
     if jobs is not None and jobs < 1:
         raise DqnRobotError(f"--jobs must be >= 1, got {jobs}")
     if backend not in ("process", "ray"):
@@ -101,6 +119,8 @@ def run(
         backend=backend,
         address=address,
         progress=progress,
+        tensorboard=tensorboard,
+        check_memory=not ignore_memory,
     )
 
 
@@ -207,6 +227,7 @@ def study_cmd(
     list_cells: Annotated[
         bool, typer.Option("--list", help="Print the cells and their runs; train nothing.")
     ] = False,
+    ignore_memory: IgnoreMemoryOpt = False,
 ) -> None:
     """Train a study's grid (cells x methods x seeds) in one pool; resumable like `run`."""
     from dqnrobot.experiment.study import STUDIES_OUT, load_study, run_study
@@ -221,7 +242,18 @@ def study_cmd(
             n += len(c.methods) * len(parsed.seeds)
         typer.echo(f"{len(parsed.cells)} cells, {n} runs, into {out or STUDIES_OUT / parsed.name}")
         return
-    path = run_study(parsed, out, jobs, force, backend, address, progress, cells=cell, seeds=seed)
+    path = run_study(
+        parsed,
+        out,
+        jobs,
+        force,
+        backend,
+        address,
+        progress,
+        cells=cell,
+        seeds=seed,
+        check_memory=not ignore_memory,
+    )
     typer.echo(f"study {parsed.name}: every run finished under {path}")
 
 
@@ -240,6 +272,43 @@ def video(
     typer.echo(f"wrote {write_video(method, seed=seed, track=track, results=results, out=out)}")
 
 
+@app.command("export")
+@_clean_errors
+def export_cmd(
+    method: Annotated[str, typer.Argument(help="Trained method.")],
+    seed: Annotated[int, typer.Option(help="Which seed's network.")] = 0,
+    results: ResultsOpt = Path("results"),
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Output folder (default results/export/<method>-seed-<k>)."),
+    ] = None,
+    weights: Annotated[
+        str,
+        typer.Option(
+            help="'target': target.pt, the published network; 'model': model.pt's float32 "
+            "target network (the training machine only)."
+        ),
+    ] = "target",
+    record: Annotated[
+        list[int] | None,
+        typer.Option(
+            help="Also record a greedy episode from this test start into OUT/episode-<i>/ "
+            "(frames and actions, for the robot driver's dry run; repeatable)."
+        ),
+    ] = None,
+) -> None:
+    """A finished run's final network as ONNX (policy.onnx) with its preprocessing, camera and
+    action table (policy.json), for the robot-side driver (robot/, `dqnrobot-drive`)."""
+    from dqnrobot.export import export_run, record_episode
+
+    folder = out or Path("results") / "export" / f"{method}-seed-{seed}"
+    run_dir = results / method / f"seed-{seed}"
+    for path in export_run(run_dir, folder, weights):
+        typer.echo(f"wrote {path}")
+    for start in record or []:
+        typer.echo(f"wrote {record_episode(run_dir, folder / f'episode-{start}', start, weights)}")
+
+
 @app.command()
 @_clean_errors
 def world(
@@ -256,11 +325,14 @@ def world(
 @_clean_errors
 def bench_env(
     steps: Annotated[int, typer.Option(help="Environment steps to time.")] = 3000,
+    world: Annotated[
+        str, typer.Option(help="'pymunk' (ours), 'pybullet' (the 3D world) or 'both'.")
+    ] = "both",
 ) -> None:
     """Environment steps per second (physics + sensors + camera) and renderer frames per second."""
     from dqnrobot.bench.env import bench_env as _bench
 
-    _bench(steps=steps)
+    _bench(steps=steps, world=world)
 
 
 @bench_app.command("train")

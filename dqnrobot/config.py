@@ -135,19 +135,41 @@ CAMERA_PRESETS: dict[str, dict[str, float]] = {
 
 #: The keys of the first config (the project's first paper.toml): every run has them.
 FIRST_KEYS = frozenset(
-    (
-        "track camera train_max_steps warmup_steps test_interval num_tests test_max_steps "
-        "replay_capacity batch_size epsilon target_update_interval gamma learning_rate "
-        "rmsprop_alpha rmsprop_eps loss double_dqn best_target_reuse reuse_threshold "
-        "profit_sharing ps_k ps_alpha ps_reward ps_until_test device precision"
-    ).split()
+    [
+        "track",
+        "camera",
+        "train_max_steps",
+        "warmup_steps",
+        "test_interval",
+        "num_tests",
+        "test_max_steps",
+        "replay_capacity",
+        "batch_size",
+        "epsilon",
+        "target_update_interval",
+        "gamma",
+        "learning_rate",
+        "rmsprop_alpha",
+        "rmsprop_eps",
+        "loss",
+        "double_dqn",
+        "best_target_reuse",
+        "reuse_threshold",
+        "profit_sharing",
+        "ps_k",
+        "ps_alpha",
+        "ps_reward",
+        "ps_until_test",
+        "device",
+        "precision",
+    ]
 )
 
 #: What each later key meant before it existed: a run whose config.json lacks the key was made
 #: before it and ran with this value (the key's default when it was added, the behaviour the
 #: code had before). The one table for this: the env builds an old run's world from it
 #: (``env.world_options``) and record.py matches an old run's config with it. A new key goes
-#: in here with the behaviour before it, whatever its default (tests/test_config.py checks that
+#: in here with the behaviour before it, whatever its default (tests/test_worlds.py checks that
 #: every key is in FIRST_KEYS or here).
 BEFORE_THE_KEY: dict[str, Any] = {
     "center_line": True,

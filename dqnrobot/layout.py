@@ -12,6 +12,7 @@ it from here (docs/ARCHITECTURE.md, "Results layout")::
         target.pt          the final target network: weights only, bfloat16, compressed
         model.pt           every network in float32: online, target, best target (never published)
         checkpoint.pt      everything a resume needs, replay memory included (never published)
+        events.out.tfevents.dqnrobot   the live curves, with --tensorboard (never published)
         DONE               written last
     <results>/<method>/eval-<track>.csv (+ eval-<track>-trajectories.csv, Experiment 2)
 
@@ -41,6 +42,9 @@ TARGET_PT = "target.pt"
 MODEL_PT = "model.pt"
 CHECKPOINT_PT = "checkpoint.pt"
 DONE = "DONE"
+#: The run's TensorBoard event file (``dqnrobot run --tensorboard``, experiment/live.py): a fixed
+#: name, so a resume cuts it back like a CSV log and the Ray backend syncs it like one.
+EVENTS_FILE = "events.out.tfevents.dqnrobot"
 #: The suffix of a published, compressed file (pandas reads it by the suffix).
 COMPRESSED = ".xz"
 

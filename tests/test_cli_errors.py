@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import RING, run_in_process, tree_digest
+from helpers import RING, run_in_process, study_in_process, tree_digest
 
 # The broken variants of RING (a small valid course), each failing for one reason.
 OPEN_RING = RING.replace("  { straight = 1.4 }, { arc = 90, radius = 0.4 },\n]", "]")
@@ -67,6 +67,16 @@ CASES = [
     ("road-not-closed", ["method-d", "--set", "track='{open.toml}'"], "does not close"),
     ("start-off-road", ["method-d", "--set", "track='{offroad.toml}'"], "off the road"),
     ("missing-course", ["method-d", "--set", "track='{missing.toml}'"], "course file not found"),
+    # issue 38: numbers no config can hold, counts that would not fit
+    ("nan-value", ["method-d", "--set", "learning_rate=nan"], "learning_rate = nan is not a"),
+    ("inf-value", ["method-d", "--set", "ps_reward=-inf"], "ps_reward = -inf is not a finite"),
+    (
+        "beyond-64-bits",
+        ["method-d", "--set", "ps_k=99999999999999999999"],
+        "ps_k = 1e+20 does not fit a 64-bit integer",
+    ),
+    ("too-many-seeds", ["method-d", "--seeds", "100000000000"], "--seeds must be at most 10,000"),
+    ("seed-beyond-32-bits", ["method-d", "--seed", "4294967296"], "seeds must be in 0..4294967295"),
 ]
 if not torch.cuda.is_available():
     CASES.append(("cuda-without-gpu", ["method-d", "--set", "device=cuda"], "no CUDA GPU"))
@@ -109,4 +119,35 @@ def test_ray_backend_without_ray_installed_says_how_to_get_it(
     r = run_in_process(results, "method-d", "--backend", "ray")
     assert r.exit_code == 2
     assert r.stderr == "error: the ray backend needs ray: pip install 'dqnrobot[ray]'\n"
+    assert tree_digest(results) == before
+
+
+# (case id, study file text, a fragment of its error line)
+STUDY_CASES = [
+    ("too-many-seeds", "seeds = 100000\n", "'seeds' = 1e+05; at most 10,000"),
+    (
+        "too-many-cells",
+        "".join(
+            f"[factors.f{i}]\n" + "".join(f"l{j} = {{}}\n" for j in range(11)) for i in range(4)
+        ),
+        "the factors make 14,641 cells; at most 10,000",
+    ),
+    ("cell-name-too-long", f"[factors.f]\n{'l' * 300} = {{}}\n", "a folder name of 302 bytes"),
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"), [c[1:] for c in STUDY_CASES], ids=[c[0] for c in STUDY_CASES]
+)
+def test_a_study_too_large_is_one_error_line_and_writes_nothing(
+    tmp_path: Path, results: Path, text: str, fragment: str
+) -> None:
+    file = tmp_path / "big.toml"
+    factors = "" if "[factors." in text else "[factors.g]\na = {}\n"
+    file.write_text(f'methods = ["method-b"]\n{text}{factors}')
+    before = tree_digest(results)
+    r = study_in_process(file, results)
+    assert r.exit_code == 2, r.output
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("error: "), r.stderr
+    assert fragment in r.stderr
     assert tree_digest(results) == before

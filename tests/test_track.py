@@ -142,3 +142,127 @@ def test_nearest_gives_the_road_direction() -> None:
     px, py, tangent, dist = t.nearest(1.5 + 0.05, 1.2)  # beside the vertical straight (south)
     assert (px, py, dist) == pytest.approx((1.5, 1.2, 0.05), abs=1e-9)
     assert abs(math.sin(tangent)) == pytest.approx(1.0)
+
+
+# --- limits: what a course file may ask for --------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        (
+            "arena = [3.0, 3.0]",
+            "arena = [3000.0, 3.0]",
+            r"field 'arena' = \[3000, 3\] m: each side may be at most 30 m \(a floor picture of "
+            r"3,000 pixels a side\)",
+        ),
+        (
+            "{ straight = 0.55 },\n    { arc = 270",
+            "{ straight = 1e9 },\n    { arc = 270",
+            r"pieces\[0\]: field 'straight' = 1e\+09 m is longer than the arena's perimeter, 12 m",
+        ),
+        (
+            "{ arc = 270, radius = 0.55 }",
+            "{ arc = 1e12, radius = 0.55 }",
+            r"pieces\[1\]: field 'arc' = 1e\+12 degrees turns more than a full circle; at most 360",
+        ),
+        (
+            "{ arc = 270, radius = 0.55 }",
+            "{ arc = 270, radius = 1e6 }",
+            r"pieces\[1\]: arc = 270 degrees of radius 1e\+06 m: 4\.71239e\+06 m is longer than "
+            r"the arena's perimeter, 12 m",
+        ),
+        ("road_width = 0.60", "road_width = 3.5", r"field 'road_width' = 3\.5 m: the road must"),
+        ("line_width = 0.03", "line_width = 1e-9", r"field 'line_width' = 1e-09 m; at least"),
+        ("wall_height = 0.15", "wall_height = 1e300", r"field 'wall_height' = 1e\+300 m; at most"),
+        (
+            "start = [1.5, 1.5, 0.0]",
+            "start = [1e300, 1.5, 0.0]",
+            r"field 'start' = \[1e\+300, 1\.5, 0\] lies outside the arena \[0, 3\] x \[0, 3\]",
+        ),
+        (
+            "headings = [0, 45, 90, 135, 180, 225, 270, 315]",
+            "headings = [" + ", ".join(["0"] * 361) + "]",
+            r"\[starts.test\]: field 'headings' has 361 headings; at most 360",
+        ),
+        (
+            "positions = [[1.5, 1.5],",
+            "positions = [" + "[1.5, 1.5], " * 126 + "[1.5, 1.5],",
+            r"129 positions x 8 headings make 1,032 test starts; at most 1,000",
+        ),
+        (
+            "arena = [3.0, 3.0]",
+            "arena = [99999999999999999999999, 3.0]",
+            r"field 'arena' must be a list of 2 numbers",
+        ),
+    ],
+    ids=[
+        "arena",
+        "straight",
+        "arc-turn",
+        "arc-length",
+        "road-width",
+        "line-width",
+        "wall-height",
+        "start",
+        "headings",
+        "test-starts",
+        "beyond-64-bits",
+    ],
+)
+def test_course_limits_are_one_line_naming_field_value_and_limit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, old: str, new: str, message: str
+) -> None:
+    """Each limit refuses before anything is built: no center line walked, no floor painted."""
+    import dqnrobot.world.track as track
+
+    def never(*args: object) -> None:
+        raise AssertionError("built before the limit was checked")
+
+    monkeypatch.setattr(track, "_floor", never)
+    if "starts" not in message and "headings" not in message:
+        monkeypatch.setattr(track, "_turtle", never)
+    path = _write(tmp_path, _variant(old, new))
+    with pytest.raises(DqnRobotError, match=message) as err:
+        load_track(path)
+    assert str(err.value).startswith(f"course file {path}: ")
+    assert "\n" not in str(err.value)
+
+
+def test_pieces_and_road_length_limits(tmp_path: Path) -> None:
+    text = FIGURE8.read_text()
+    pieces = text.split("pieces = [\n", 1)[1].split("\n]", 1)[0]
+    # 8 laps of the 8 over itself: 48 pieces, 59 m of road: a course that loads
+    laps = text.replace(pieces, ",\n".join([pieces.rstrip(",")] * 8))
+    assert len(load_track(_write(tmp_path, laps)).centerline) > 8 * 700
+    many = text.replace(pieces, ",\n".join([pieces.rstrip(",")] * 170))
+    with pytest.raises(DqnRobotError, match=r"field 'pieces' has 1,020 pieces; at most 1,000"):
+        load_track(_write(tmp_path, many))
+    long = text.replace(pieces, ",\n".join([pieces.rstrip(",")] * 70))
+    with pytest.raises(DqnRobotError, match=r"makes a road 516\.854 m long; at most 500 m"):
+        load_track(_write(tmp_path, long))
+
+
+def test_a_course_file_over_a_mebibyte_is_refused_unread(tmp_path: Path) -> None:
+    path = _write(tmp_path, FIGURE8.read_text() + "#" * (1 << 20) + "\n")
+    size = path.stat().st_size
+    with pytest.raises(DqnRobotError, match=f"is {size:,} bytes; a course file may have at most"):
+        load_track(path)
+
+
+def test_a_course_file_that_is_not_text(tmp_path: Path) -> None:
+    path = tmp_path / "course.toml"
+    path.write_bytes(b'name = "\xff"\n')
+    with pytest.raises(DqnRobotError, match="is not UTF-8 text"):
+        load_track(path)
+
+
+def test_the_shipped_courses_are_well_inside_the_limits() -> None:
+    import dqnrobot.world.track as track
+
+    for name in track_names():
+        t = load_track(name)
+        assert max(t.arena) * 10 <= track.MAX_ARENA_SIDE
+        length = float(np.linalg.norm(np.diff(t.centerline, axis=0), axis=1).sum())
+        assert length * 40 < track.MAX_ROAD_LENGTH
+        assert len(t.test_starts) * 40 < track.MAX_TEST_STARTS

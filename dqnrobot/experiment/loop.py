@@ -12,12 +12,13 @@ updated target network").
 
 from __future__ import annotations
 
+import contextlib
 import random
 import time
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -57,6 +58,9 @@ from dqnrobot.experiment.saved_state import (
 )
 from dqnrobot.world.reversal import starts_needing_reversal
 from dqnrobot.world.track import load_track
+
+if TYPE_CHECKING:
+    from dqnrobot.experiment.live import LiveCurves
 
 #: Progress callback: receives a dict with ``seed, step, total_steps, test, num_tests,
 #: last_reward, steps_per_s`` (and ``event``: "start", "step", "test" or "done").
@@ -310,7 +314,7 @@ def _open_run_folder(
     if ckpt is None:
         faults.check_fresh(run_dir)  # a deleted checkpoint is no reason to start afresh
         # No checkpoint: whatever rows a killed first attempt left are thrown away.
-        for name in log_names:
+        for name in [*log_names, layout.EVENTS_FILE]:
             (run_dir / name).unlink(missing_ok=True)
         engine = engine_record(learner, requested)
         atomic_write_json(
@@ -323,7 +327,250 @@ def _open_run_folder(
         # Rows written after the checkpoint are cut off; the loop writes them again, the same.
         for name, length in ckpt["csv_sizes"].items():
             truncate_to(run_dir / name, length)
+        # So are the live curves' points (with or without --tensorboard this time); live.py
+        # (and tensorboard's protobufs, ~0.3 s) is imported only where there are curves.
+        if (run_dir / layout.EVENTS_FILE).exists():
+            from dqnrobot.experiment.live import cut_back
+
+            cut_back(run_dir / layout.EVENTS_FILE, ckpt["step"])
     return ckpt, identity
+
+
+@dataclass
+class _Session:
+    """What one process's part of a run works with, besides the counters: the pieces, the
+    files, the clock and the optional live curves (made by :func:`_session`)."""
+
+    config: Config  #: the run's config, its precision pinned
+    seed: int
+    run_dir: Path
+    pieces: _Pieces
+    identity: dict[str, Any]  #: the run's identity, which each checkpoint records
+    logs: dict[str, CsvLog]  #: the CSV logs by file name
+    n_test_starts: int  #: the course's test starts (3 positions x 8 directions)
+    needing_reversal: tuple[int, ...]  #: the starts the probe's mean leaves out
+    progress: Progress | None
+    live: LiveCurves | None  #: the TensorBoard curves (``--tensorboard``), or None
+    elapsed_before: float  #: seconds trained by the processes before this one
+    step_at_start: int  #: the step this process began at
+    t0: float = field(default_factory=time.monotonic)
+
+    def elapsed(self) -> float:
+        """Seconds trained so far, by this process and those before it."""
+        return self.elapsed_before + time.monotonic() - self.t0
+
+    def report(self, event: str, run: _Counters) -> None:
+        """Tell the progress callback where the run stands (see :data:`Progress`)."""
+        if self.progress is None:
+            return
+        dt = time.monotonic() - self.t0
+        self.progress(
+            {
+                "event": event,
+                "seed": self.seed,
+                "step": run.step,
+                "total_steps": self.config.total_steps,
+                "test": run.test,
+                "num_tests": self.config.num_tests,
+                "last_reward": run.last_reward,
+                "steps_per_s": (run.step - self.step_at_start) / dt if dt > 0 else 0.0,
+            }
+        )
+
+    def close(self) -> None:
+        """Close the files this process writes to."""
+        for log in self.logs.values():
+            log.close()
+        if self.live is not None:
+            self.live.close()
+
+
+@contextlib.contextmanager
+def _session(
+    config: Config,
+    seed: int,
+    run_dir: Path,
+    method: str,
+    protocol: str | None,
+    progress: Progress | None,
+    tensorboard: bool,
+) -> Iterator[tuple[_Session, _Counters, np.ndarray] | None]:
+    """Check the run folder against the config, seed and build the pieces, and make the folder
+    ready: a fresh run, or one resumed from its checkpoint. The caller holds the run's lock.
+    On the way out, the session's files are closed, whatever happened.
+
+    Args:
+        config: the config :func:`train_seed` was given.
+        seed: the run's seed.
+        run_dir: the run folder.
+        method: the method name written to config.json.
+        protocol: the protocol overlay's name written to config.json.
+        progress: the progress callback, or None.
+        tensorboard: write the live curves.
+
+    Yields:
+        (the session, the counters, the training env's observation), or None when the folder
+        holds this run finished.
+
+    Raises:
+        DqnRobotError: the folder holds a run of another config, or a damaged one.
+    """
+    requested = config.precision
+    # "auto": the precision this run began with, or this machine's choice for a new run
+    config = pin_precision(config, run_dir, resolve_device(config.device).type)
+    why = config_mismatch(run_dir, config.to_dict(), seed)
+    if why:
+        raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
+    if layout.is_done(run_dir):
+        yield None
+        return
+    # The pieces of the algorithm, seeded, are built before any file is touched.
+    pieces = _seed_and_build(config, seed)
+    track = load_track(config.track)
+    # method-g judges reuse on the probe's mean over the starts that can be survived forward;
+    # the live curves show that mean for every probing run.
+    probe_mean = config.reuse_measure == "probe" or (tensorboard and config.probe_starts)
+    needing_reversal = starts_needing_reversal(track) if probe_mean else ()
+    log_columns = _log_columns(config)
+    ckpt, identity = _open_run_folder(
+        run_dir, config, seed, method, protocol, pieces.learner, requested, log_columns
+    )
+    logs = {name: CsvLog(run_dir / name, columns) for name, columns in log_columns.items()}
+    if ckpt is None:
+        obs, _ = pieces.env.reset(seed=seed, options={"start": "train"})
+        run = _Counters()
+    else:
+        obs, run = _restore_state(ckpt, pieces)
+    live = None
+    if tensorboard:
+        from dqnrobot.experiment.live import LiveCurves
+
+        live = LiveCurves(run_dir, run.step, config.warmup_steps, config.epsilon)
+    session = _Session(
+        config,
+        seed,
+        run_dir,
+        pieces,
+        identity,
+        logs,
+        len(track.test_starts),
+        needing_reversal,
+        progress,
+        live,
+        elapsed_before=run.elapsed_before,
+        step_at_start=run.step,
+    )
+    try:
+        yield session, run, obs
+    finally:
+        session.close()
+
+
+def _log_episode(s: _Session, run: _Counters, collided: bool) -> None:
+    """train.csv's row of the learning episode that just ended (and its live points)."""
+    s.logs[layout.TRAIN_CSV].append(
+        [
+            {
+                "episode": run.episode,
+                "step": run.step,
+                "steps": run.ep_steps,
+                "return": run.ep_return,
+                "collisions": int(collided),
+                "mean_loss": mean_or_nan(run.ep_loss, run.ep_updates),
+                "mean_max_q": mean_or_nan(run.ep_maxq, run.ep_updates),
+                "wall_time": round(s.elapsed(), layout.WALL_TIME_DECIMALS),
+            }
+        ]
+    )
+    if s.live is not None:
+        s.live.episode(run.step, run.ep_return, run.ep_steps, int(collided))
+
+
+def _test_and_checkpoint(s: _Session, run: _Counters, obs: np.ndarray) -> None:
+    """A test run (§6.1.1) of the target network, the probe beside it, best-target reuse
+    (§5.1), their rows in the logs, then the checkpoint a resume starts from.
+
+    Args:
+        s: the session.
+        run: the counters; ``run.test`` is this test's number.
+        obs: the training env's observation, for the checkpoint.
+    """
+    config, pieces, logs = s.config, s.pieces, s.logs
+    learner, reuse = pieces.learner, pieces.reuse
+    start_index = int(pieces.test_rng.integers(s.n_test_starts))
+    # A fresh test env each time (a few ms): a test then depends on nothing but (seed, test
+    # number, target network), in a resumed run as in an uninterrupted one.
+    test_env = make_run_env(config, config.test_max_steps)
+    reward_sum, t_steps, collided, rows = run_test(
+        test_env, learner, start_index, _test_reset_seed(s.seed, run.test)
+    )
+    test_env.close()
+    probe = []
+    if layout.PROBE_CSV in logs:
+        # Beyond the paper: the same target network from every test start.
+        probe = run_probe(config, learner, s.seed, run.test, s.n_test_starts)
+        logs[layout.PROBE_CSV].append([{"test": run.test, "step": run.step, **r} for r in probe])
+    if config.reuse_measure == "probe":
+        judged = probe_score(probe, s.needing_reversal)
+    else:
+        judged = reward_sum
+    fired = bool(reuse.observe(judged, learner.target)) if reuse else False
+    run.last_reward = reward_sum
+    logs[layout.TRAJECTORIES_CSV].append(
+        [{"test": run.test, "start_index": start_index, **r} for r in rows]
+    )
+    row = {
+        "test": run.test,
+        "step": run.step,
+        "reward": reward_sum,
+        "steps": t_steps,
+        "collided": collided,
+        "reuse_fired": fired,
+        "start_index": start_index,
+        "wall_time": s.elapsed(),
+    }
+    logs[layout.EVALS_CSV].append([row])
+    if pieces.sharing is not None and 0 < config.ps_until_test <= run.test:
+        # method-f: Profit Sharing only in the early stage. Switched off, its next push releases
+        # what it still holds, rewards unchanged, and then passes through.
+        pieces.sharing.enabled = False
+    if s.live is not None:
+        # On disk before the checkpoint: a resume continues the curves from here.
+        s.live.test(run.step, _live_test_values(row, probe, s.needing_reversal))
+    state = _checkpoint_state(s.identity, pieces, run, obs, s.elapsed(), logs)
+    save_checkpoint(s.run_dir / layout.CHECKPOINT_PT, state)
+    if s.live is not None:
+        s.live.restart_clock()
+
+
+def _live_test_values(
+    row: dict[str, Any], probe: list[dict[str, Any]], needing_reversal: tuple[int, ...]
+) -> dict[str, float]:
+    """A test's live scalars: evals.csv's numbers and, with the probe, its two means."""
+    values = {k: float(row[k]) for k in ("reward", "steps", "collided", "reuse_fired")}
+    if probe:
+        values["probe_mean"] = probe_score(probe, needing_reversal)
+        values["probe_mean_all"] = float(np.mean([r["reward"] for r in probe]))
+    return values
+
+
+def _finish(s: _Session) -> None:
+    """Write the run's networks, then DONE: the run counts as finished from here on."""
+    learner, reuse = s.pieces.learner, s.pieces.reuse
+    s.close()
+    s.pieces.env.close()
+    # Every network in float32, for this machine (model.pt is never published) ...
+    atomic_torch_save(
+        s.run_dir / layout.MODEL_PT,
+        {
+            "online": learner.online.state_dict(),
+            "target": learner.target.state_dict(),
+            "best_target": reuse.best_state if reuse is not None else None,
+        },
+    )
+    # ... and the run's result, the final target network, in its published form.
+    save_target_network(s.run_dir / layout.TARGET_PT, learner.target.state_dict())
+    atomic_write_text(s.run_dir / layout.DONE, f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
 
 
 def train_seed(
@@ -334,6 +581,7 @@ def train_seed(
     *,
     method: str | None = None,
     protocol: str | None = None,
+    tensorboard: bool = False,
 ) -> Path:
     """Train one seed into ``run_dir``; resume from its checkpoint.pt when there is one.
 
@@ -344,6 +592,9 @@ def train_seed(
         progress: called now and then with a dict of counters (see :data:`Progress`).
         method: the method name written to config.json (default: ``run_dir``'s parent folder).
         protocol: the protocol overlay's name written to config.json.
+        tensorboard: also write the run's live curves for TensorBoard into ``run_dir``
+            (:mod:`dqnrobot.experiment.live`); a run option, not a config key: it changes no
+            bit of the run.
 
     Returns:
         ``run_dir``, which then holds every file of the results layout with DONE written last.
@@ -354,61 +605,18 @@ def train_seed(
     """
     run_dir = Path(run_dir)
     method = method or run_dir.parent.name
-    with RunLock(run_dir):
-        requested = config.precision
-        # "auto": the precision this run began with, or this machine's choice for a new run
-        config = pin_precision(config, run_dir, resolve_device(config.device).type)
-        why = config_mismatch(run_dir, config.to_dict(), seed)
-        if why:
-            raise DqnRobotError(f"{why}; use --force to move it aside, or another --out")
-        if layout.is_done(run_dir):
-            return run_dir
-        # --- seeding and the pieces of the algorithm (built before any file is touched) ----------
-        pieces = _seed_and_build(config, seed)
-        learner, memory, sharing, reuse, env, rng, test_rng = pieces
-        track = load_track(config.track)
-        n_test_starts = len(track.test_starts)  # 3 positions x 8 directions
-        # method-g judges reuse on the probe's mean over the starts that can be survived forward
-        needing_reversal = starts_needing_reversal(track) if config.reuse_measure == "probe" else ()
-        log_columns = _log_columns(config)
-
-        # --- the run folder: fresh, or cut back to the last checkpoint ---------------------------
-        ckpt, identity = _open_run_folder(
-            run_dir, config, seed, method, protocol, learner, requested, log_columns
-        )
-        ckpt_path = run_dir / layout.CHECKPOINT_PT
-        logs = {name: CsvLog(run_dir / name, columns) for name, columns in log_columns.items()}
-        if ckpt is None:
-            obs, _ = env.reset(seed=seed, options={"start": "train"})
-            run = _Counters()
-        else:
-            obs, run = _restore_state(ckpt, pieces)
-
-        t0 = time.monotonic()
-        step_at_t0 = run.step
-
-        def elapsed() -> float:
-            return run.elapsed_before + time.monotonic() - t0
-
-        def report(event: str) -> None:
-            if progress is None:
-                return
-            dt = time.monotonic() - t0
-            progress(
-                {
-                    "event": event,
-                    "seed": seed,
-                    "step": run.step,
-                    "total_steps": config.total_steps,
-                    "test": run.test,
-                    "num_tests": config.num_tests,
-                    "last_reward": run.last_reward,
-                    "steps_per_s": (run.step - step_at_t0) / dt if dt > 0 else 0.0,
-                }
-            )
-
-        report("start")
-        # --- the algorithm -----------------------------------------------------------------------
+    with (
+        RunLock(run_dir),
+        _session(config, seed, run_dir, method, protocol, progress, tensorboard) as opened,
+    ):
+        if opened is None:
+            return run_dir  # finished already
+        s, run, obs = opened
+        config = s.config
+        learner, memory, sharing, _, env, rng, _ = s.pieces
+        live = s.live
+        s.report("start", run)
+        # --- the algorithm: Fig. 2 with the protocol of §6.1.1 -----------------------------------
         while run.step < config.total_steps:
             if run.step < config.warmup_steps:
                 action = int(rng.integers(4))  # warm-up: only collect experience, uniformly
@@ -443,25 +651,14 @@ def train_seed(
                 run.ep_loss += float(loss)
                 run.ep_maxq += float(max_q)
                 run.ep_updates += 1
+                if live is not None:
+                    live.update(float(loss), float(max_q))
             if run.step % config.target_update_interval == 0:
                 learner.sync_target()
 
             obs = next_obs
             if terminated or truncated:
-                logs[layout.TRAIN_CSV].append(
-                    [
-                        {
-                            "episode": run.episode,
-                            "step": run.step,
-                            "steps": run.ep_steps,
-                            "return": run.ep_return,
-                            "collisions": int(bool(info["collided"])),
-                            "mean_loss": mean_or_nan(run.ep_loss, run.ep_updates),
-                            "mean_max_q": mean_or_nan(run.ep_maxq, run.ep_updates),
-                            "wall_time": round(elapsed(), layout.WALL_TIME_DECIMALS),
-                        }
-                    ]
-                )
+                _log_episode(s, run, bool(info["collided"]))
                 run.end_episode()
                 # After a collision the robot backs up to the center line and faces a random way
                 # (§6.1.1); an episode cut at the step cap restarts at the training start.
@@ -469,74 +666,16 @@ def train_seed(
                     obs, _ = env.reset(options={"start": "train"})
                 elif config.collision_terminal:
                     obs, _ = env.reset(options={"start": "recover"})
+            if live is not None:
+                live.step(run.step)
 
             learning_steps = run.step - config.warmup_steps
             if learning_steps > 0 and learning_steps % config.test_interval == 0:
                 run.test += 1
-                start_index = int(test_rng.integers(n_test_starts))
-                # A fresh test env each time (a few ms): a test then depends on nothing but
-                # (seed, test number, target network), in a resumed run as in an uninterrupted one.
-                test_env = make_run_env(config, config.test_max_steps)
-                reward_sum, t_steps, collided, rows = run_test(
-                    test_env, learner, start_index, _test_reset_seed(seed, run.test)
-                )
-                test_env.close()
-                probe = []
-                if layout.PROBE_CSV in logs:
-                    # Beyond the paper: the same target network from every test start.
-                    probe = run_probe(config, learner, seed, run.test, n_test_starts)
-                    logs[layout.PROBE_CSV].append(
-                        [{"test": run.test, "step": run.step, **r} for r in probe]
-                    )
-                judged = (
-                    probe_score(probe, needing_reversal)
-                    if config.reuse_measure == "probe"
-                    else reward_sum
-                )
-                fired = bool(reuse.observe(judged, learner.target)) if reuse else False
-                run.last_reward = reward_sum
-                logs[layout.TRAJECTORIES_CSV].append(
-                    [{"test": run.test, "start_index": start_index, **r} for r in rows]
-                )
-                logs[layout.EVALS_CSV].append(
-                    [
-                        {
-                            "test": run.test,
-                            "step": run.step,
-                            "reward": reward_sum,
-                            "steps": t_steps,
-                            "collided": collided,
-                            "reuse_fired": fired,
-                            "start_index": start_index,
-                            "wall_time": elapsed(),
-                        }
-                    ]
-                )
-                if sharing is not None and 0 < config.ps_until_test <= run.test:
-                    # method-f: Profit Sharing only in the early stage. Switched off, its next push
-                    # releases what it still holds, rewards unchanged, and then passes through.
-                    sharing.enabled = False
-                save_checkpoint(
-                    ckpt_path, _checkpoint_state(identity, pieces, run, obs, elapsed(), logs)
-                )
-                report("test")
+                _test_and_checkpoint(s, run, obs)
+                s.report("test", run)
             elif run.step % PROGRESS_EVERY == 0:
-                report("step")
-
-        for log in logs.values():
-            log.close()
-        env.close()
-        # Every network in float32, for this machine (model.pt is never published) ...
-        atomic_torch_save(
-            run_dir / layout.MODEL_PT,
-            {
-                "online": learner.online.state_dict(),
-                "target": learner.target.state_dict(),
-                "best_target": reuse.best_state if reuse is not None else None,
-            },
-        )
-        # ... and the run's result, the final target network, in its published form.
-        save_target_network(run_dir / layout.TARGET_PT, learner.target.state_dict())
-        atomic_write_text(run_dir / layout.DONE, f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
-        report("done")
+                s.report("step", run)
+        _finish(s)
+        s.report("done", run)
         return run_dir

@@ -27,6 +27,7 @@ checked (every key of every level resolves into a valid config) before anything 
 from __future__ import annotations
 
 import itertools
+import math
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -35,11 +36,17 @@ from typing import Any
 
 from dqnrobot.config import Config, experiments_dir, load_config, method_name
 from dqnrobot.errors import DqnRobotError
+from dqnrobot.experiment.runner import MAX_SEEDS
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 _TOP_KEYS = ("description", "protocol", "seeds", "methods", "set", "factors", "extra")
 #: Where ``dqnrobot study`` writes a study by default: ``results/studies/<file stem>``.
 STUDIES_OUT = Path("results") / "studies"
+#: Cells of one grid: every one is resolved into configs when the file is read (the shipped
+#: studies have 2 to 8).
+MAX_CELLS = 10_000
+#: A cell's folder name in bytes: the file systems' limit on one name (NAME_MAX).
+MAX_CELL_NAME = 255
 
 
 @dataclass(frozen=True)
@@ -102,13 +109,21 @@ def _zip(cell: Cell) -> list[tuple[str, tuple[str, dict[str, Any]]]]:
 def resolve_study_file(name_or_path: str | Path) -> Path:
     """A study file: a path, or a name under ``experiments/studies/``."""
     p = Path(name_or_path)
-    if p.is_file():
+    if _is_file(p):
         return p
     if p.suffix != ".toml" and p.parent == Path("."):
         candidate = experiments_dir() / "studies" / f"{p}.toml"
-        if candidate.is_file():
+        if _is_file(candidate):
             return candidate
     raise DqnRobotError(f"study file not found: {name_or_path}")
+
+
+def _is_file(p: Path) -> bool:
+    """``p.is_file()``, False too for a name the system refuses (too long: ENAMETOOLONG)."""
+    try:
+        return p.is_file()
+    except OSError:
+        return False
 
 
 def _str_list(value: Any, key: str, where: str) -> list[str]:
@@ -143,6 +158,8 @@ def load_study(name_or_path: str | Path) -> Study:
     seeds = data.get("seeds", 3)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise DqnRobotError(f"{where}: 'seeds' must be an integer >= 1, got {seeds!r}")
+    if seeds > MAX_SEEDS:
+        raise DqnRobotError(f"{where}: 'seeds' = {seeds:.3g}; at most {MAX_SEEDS:,}")
     protocol = data.get("protocol", "paper")
     if not isinstance(protocol, str):
         raise DqnRobotError(f"{where}: 'protocol' must be a name or path, got {protocol!r}")
@@ -176,6 +193,9 @@ def load_study(name_or_path: str | Path) -> Study:
                 raise DqnRobotError(
                     f"{where}: [[extra]] #{i + 1} names {f} = {lv!r}, which is no factor level"
                 )
+    n_cells = math.prod(len(levels) for levels in factors.values())
+    if n_cells > MAX_CELLS:  # counted before a single one is made
+        raise DqnRobotError(f"{where}: the factors make {n_cells:,} cells; at most {MAX_CELLS:,}")
     cells = []
     for combo in itertools.product(*(list(levels) for levels in factors.values())):
         levels = dict(zip(factors, combo, strict=True))
@@ -184,6 +204,11 @@ def load_study(name_or_path: str | Path) -> Study:
             if all(levels[f] == lv for f, lv in ex.get("where", {}).items()):
                 cell_methods += [m for m in ex["methods"] if m not in cell_methods]
         name = "_".join(f"{f}-{lv}" for f, lv in levels.items())
+        if len(name.encode()) > MAX_CELL_NAME:
+            raise DqnRobotError(
+                f"{where}: cell {name[:40]}... has a folder name of {len(name.encode())} bytes; "
+                f"at most {MAX_CELL_NAME} (shorter factor or level names)"
+            )
         keys = [(f, factors[f][lv]) for f, lv in levels.items()]
         cells.append(Cell(name, levels, keys, cell_methods))
     study = Study(
@@ -215,6 +240,7 @@ def run_study(
     progress: bool = True,
     cells: list[str] | None = None,
     seeds: list[int] | None = None,
+    check_memory: bool = True,
 ) -> Path:
     """Train every (cell, method, seed) of ``study`` into ``out`` (default
     ``results/studies/<name>``) in one pool; finished runs are skipped, unfinished ones resume.
@@ -222,6 +248,7 @@ def run_study(
     Args:
         cells: only these cells (names as ``dqnrobot study FILE --list`` prints them).
         seeds: only these of the study's seeds.
+        check_memory: check the runs' memory first (``run_methods``' ``check_memory``).
 
     Returns:
         The study's results directory (it also holds a copy of the study file, ``study.toml``).
@@ -247,9 +274,14 @@ def run_study(
     ]
     copy = out / "study.toml"
     text = study.path.read_text(encoding="utf-8")
-    if not copy.is_file():
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(copy, text)
+
+    def keep_a_copy() -> None:
+        # Once every run is checked (run_plans calls it before it writes): a refused study
+        # leaves its results folder as it was.
+        if not copy.is_file():
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(copy, text)
+
     if seeds is not None:
         outside = sorted(set(seeds) - set(study.seeds))
         if outside:
@@ -258,7 +290,18 @@ def run_study(
                 f"not {outside[0]}"
             )
     chosen_seeds = [s for s in study.seeds if seeds is None or s in seeds]
-    run_plans(plans, chosen_seeds, jobs, study.protocol, force, backend, address, progress)
+    run_plans(
+        plans,
+        chosen_seeds,
+        jobs,
+        study.protocol,
+        force,
+        backend,
+        address,
+        progress,
+        check_memory=check_memory,
+        before_writing=keep_a_copy,
+    )
     # The file the finished grid ran with (a run's config.json has its exact keys).
     atomic_write_text(copy, text)
     return out

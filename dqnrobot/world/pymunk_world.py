@@ -1,4 +1,4 @@
-"""Our world: the pymunk 2D course with the raycast camera, as one :class:`~dqnrobot.world.base.World`.
+"""Our world: the pymunk 2D course and the raycast camera, as a :class:`~dqnrobot.world.base.World`.
 
 The robot is a disc among static wall segments (:mod:`dqnrobot.world.physics`), its 8 distance
 sensors are pymunk segment queries (:mod:`dqnrobot.world.sensors`) and its camera is the numpy

@@ -41,6 +41,7 @@ def run_jobs(
     jobs: int | None,
     address: str | None,
     progress: bool,
+    memory: dict[str, int] | None = None,
 ) -> dict[str, str]:
     """Train the jobs on ``backend`` (checked by :func:`check_backend`).
 
@@ -51,6 +52,9 @@ def run_jobs(
         jobs: runs at a time, or None for the backend's default.
         address: the Ray cluster address (backend ``"ray"``), or None.
         progress: draw a progress bar per run.
+        memory: each run's estimated peak memory in bytes, by its key, or None (unchecked:
+            ``--ignore-memory``); the Ray backend declares it to Ray's scheduler (the local one
+            has had its runs at a time fitted to it already).
 
     Returns:
         {run key: why} of the runs that failed.
@@ -58,7 +62,7 @@ def run_jobs(
     if backend == "ray":
         from dqnrobot.experiment.backends import ray as ray_backend
 
-        return ray_backend.run(todo, protocol, address, jobs, progress)
+        return ray_backend.run(todo, protocol, address, jobs, progress, memory)
     from dqnrobot.experiment.backends import process
 
     return process.run(todo, protocol, jobs, progress)

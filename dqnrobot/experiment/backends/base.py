@@ -21,6 +21,8 @@ class Job:
     run_dir: Path
     config: Config
     cell: str = ""  #: the study cell the run belongs to ("" outside a study)
+    #: write the run's live curves for TensorBoard (a run option, not a config key)
+    tensorboard: bool = False
 
     @property
     def key(self) -> str:

@@ -62,7 +62,13 @@ def _worker(job: Job, protocol: str | None, threads: int, q: Any, parent: int) -
 
     try:
         train_seed(
-            job.config, job.seed, job.run_dir, progress, method=job.method, protocol=protocol
+            job.config,
+            job.seed,
+            job.run_dir,
+            progress,
+            method=job.method,
+            protocol=protocol,
+            tensorboard=job.tensorboard,
         )
         q.put(("done", job.key, None))
     except DqnRobotError as e:
@@ -98,11 +104,15 @@ def _run_here(
                     lambda d, k=job.key: bars.update(k, d),  # type: ignore[misc]
                     method=job.method,
                     protocol=protocol,
+                    tensorboard=job.tensorboard,
                 )
-            except DqnRobotError as e:
-                failed[job.key] = str(e)
+            except (DqnRobotError, MemoryError) as e:
+                # A MemoryError gets here only past the memory check (--ignore-memory, or a
+                # machine that filled up meanwhile): one line, like any failed run's.
+                why = str(e) if isinstance(e, DqnRobotError) else f"out of memory: {e}"
+                failed[job.key] = why
                 if len(todo) > 1:
-                    say(f"{job.key} failed: {e}")
+                    say(f"{job.key} failed: {why}")
                 continue
             if not progress:
                 say(f"{job.key}: done")

@@ -28,6 +28,7 @@ _SYNC_ORDER = (
     layout.TRAIN_CSV,
     layout.TRAJECTORIES_CSV,
     layout.PROBE_CSV,
+    layout.EVENTS_FILE,
     layout.CHECKPOINT_PT,
 )
 #: ... and at the end; DONE last of all.
@@ -152,7 +153,15 @@ def _ray_task(
             q.put(("progress", job.key, d))
 
         try:
-            train_seed(job.config, job.seed, rdir, progress, method=job.method, protocol=protocol)
+            train_seed(
+                job.config,
+                job.seed,
+                rdir,
+                progress,
+                method=job.method,
+                protocol=protocol,
+                tensorboard=job.tensorboard,
+            )
         except DqnRobotError as e:
             # Name the driver's run folder, not this temporary copy, and the node it failed on.
             why = str(e).replace(str(rdir), str(job.run_dir))
@@ -177,12 +186,46 @@ def _ray_failure(e: BaseException) -> tuple[str, bool]:
     return why, lost
 
 
+def check_node_memory(todo: list[Job], memory: dict[str, int]) -> bool:
+    """Refuse, before any task is sent, a run whose estimated peak memory no node of the
+    cluster has: Ray would leave its task waiting for such a node forever.
+
+    Args:
+        todo: the runs to train.
+        memory: each run's estimated peak in bytes, by its key.
+
+    Returns:
+        Whether the nodes report their memory (False: nothing to check or declare against).
+
+    Raises:
+        DqnRobotError: naming the run, its estimate and the largest node's memory.
+    """
+    import ray
+
+    from dqnrobot.experiment.memory import IGNORE_HINT, size
+
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    most = max((n.get("Resources", {}).get("memory", 0) for n in nodes), default=0)
+    if most <= 0:
+        return False
+    for job in todo:
+        need = memory.get(job.key, 0)
+        if need > most:
+            raise DqnRobotError(
+                f"{job.key} needs an estimated {size(need)} at its peak, more than any node of "
+                f"the Ray cluster has ({size(most)} of Ray's memory resource); lower "
+                f"replay_capacity ({IGNORE_HINT})"
+            )
+    return True
+
+
 def run(
     todo: list[Job],
     protocol: str | None,
     address: str | None,
     jobs: int | None,
     progress: bool,
+    memory: dict[str, int] | None = None,
 ) -> dict[str, str]:
     """Train the jobs as Ray tasks, ``jobs`` at a time over the cluster (default: all at once).
 
@@ -193,13 +236,16 @@ def run(
             connected to, or as ``init`` says: a local one on loopback).
         jobs: runs at a time, or None.
         progress: draw a progress bar per run.
+        memory: each run's estimated peak memory in bytes, by its key: every task declares it
+            (Ray's ``memory`` resource), so that Ray puts no more runs on a node than its memory
+            holds; None: declare nothing (``--ignore-memory``).
 
     Returns:
         {run key: why} of the runs that failed.
 
     Raises:
-        DqnRobotError: the cluster lost the driver's own node, or a local Ray instance did not
-            stay on loopback.
+        DqnRobotError: the cluster lost the driver's own node, a local Ray instance did not
+            stay on loopback, or a run needs more memory than any node has.
     """
     import ray
     import ray.exceptions
@@ -209,6 +255,8 @@ def run(
     started_here = init(address)
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
+        if memory is not None and not check_node_memory(todo, memory):
+            memory = None
         # jobs at a time over the cluster's CPUs; by default every run at once.
         threads = threads_per_job(min(jobs or len(todo), len(todo)), cpus=cpus)
         # The queue lives on the driver's own node: a worker node that dies takes its runs with
@@ -228,7 +276,8 @@ def run(
 
             def submit(job: Job) -> Any:
                 # The run's files as the driver holds them now: its last checkpoint received.
-                return task.remote(
+                declared = task.options(memory=memory[job.key]) if memory is not None else task
+                return declared.remote(
                     job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q
                 )
 
