@@ -91,7 +91,7 @@ class Config:
 #: a type where a field's annotation is evaluated; ``_coerce`` takes either.
 FIELDS: dict[str, Any] = {f.name: f.type for f in dataclasses.fields(Config)}
 _TYPES = {"str": str, "int": int, "float": float, "bool": bool}
-_CHOICES = {
+CHOICES = {
     "camera": ("body", "nobody"),
     "camera_preset": ("ours", "webots"),
     "restart_heading": ("road", "four", "random"),
@@ -209,7 +209,7 @@ def apply_layer(values: dict[str, Any], layer: dict[str, Any], where: str) -> No
             raise _unknown_key(key, where)
     if "camera_preset" in layer:
         preset = layer["camera_preset"]
-        if preset not in CAMERA_PRESETS:
+        if not isinstance(preset, str) or preset not in CAMERA_PRESETS:
             raise DqnRobotError(
                 f"camera_preset = {preset!r} in {where}; choose one of {', '.join(CAMERA_PRESETS)}"
             )
@@ -242,18 +242,28 @@ def _read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise DqnRobotError(f"malformed TOML in {path}: {e}") from None
+    except UnicodeDecodeError:
+        raise DqnRobotError(f"{path} is not UTF-8 text (TOML files are)") from None
     except OSError as e:
         raise DqnRobotError(f"cannot read {path}: {e.strerror}") from None
+
+
+def _is_file(path: Path) -> bool:
+    """``path.is_file()``, False for a name the OS refuses (too long, a NUL byte)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def _resolve_file(name_or_path: str, kind: str) -> Path:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.parent != Path("."):
-        if not p.is_file():
+        if not _is_file(p):
             raise DqnRobotError(f"{kind} file not found: {p}")
         return p
     candidate = experiments_dir() / f"{name_or_path}.toml"
-    if candidate.is_file():
+    if _is_file(candidate):
         return candidate
     known = known_methods() if kind == "method" else known_protocols()
     raise DqnRobotError(f"unknown {kind} {name_or_path!r}; known: {', '.join(known)}")
@@ -270,7 +280,7 @@ def _method_layers(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[Path, 
     if not isinstance(parent, str):
         raise DqnRobotError(f"{path}: 'extends' must be a method name, got {parent!r}")
     base = experiments_dir() / f"{parent}.toml" if "/" not in parent else Path(parent)
-    if not base.is_file():
+    if not _is_file(base):
         raise DqnRobotError(f"{path}: extends unknown method {parent!r}")
     return [*_method_layers(base, (*seen, path.resolve())), (path, data)]
 
@@ -327,7 +337,7 @@ def validate(c: Config) -> Config:
     ):
         if getattr(c, key) < 1:
             raise bad(key, "must be >= 1")
-    for key, choices in _CHOICES.items():
+    for key, choices in CHOICES.items():
         if getattr(c, key) not in choices:
             raise DqnRobotError(f"{key} = {getattr(c, key)!r}; choose one of {', '.join(choices)}")
     if not 0.0 <= c.epsilon <= 1.0:

@@ -26,7 +26,7 @@ import re
 import tempfile
 import tomllib
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -35,10 +35,11 @@ from click.testing import Result
 from helpers import RING, files_digest, tree_digest
 from hypothesis import HealthCheck, Phase, event, example, given, settings
 from hypothesis import strategies as st
+from hypothesis.errors import InvalidArgument
 from typer.testing import CliRunner
 
 from dqnrobot.cli import app
-from dqnrobot.config import _CHOICES, FIELDS
+from dqnrobot.config import CHOICES, FIELDS
 
 LONG = os.environ.get("DQNROBOT_FUZZ") == "long"
 #: Examples per property: the short budget of ``make test``, or the long one on demand.
@@ -196,8 +197,8 @@ def value_for(key: str) -> st.SearchStrategy[Any]:
         )
     elif kind == "bool":
         typed = st.booleans()
-    elif key in _CHOICES:
-        typed = st.sampled_from(_CHOICES[key]) | st.text(max_size=10)
+    elif key in CHOICES:
+        typed = st.sampled_from(CHOICES[key]) | st.text(max_size=10)
     elif key == "track":
         typed = st.sampled_from(["figure8", "concave", "nowhere", "x.toml", "/", ""]) | st.text()
     else:
@@ -244,7 +245,8 @@ def check(r: Result, results: Path, before: dict[str, str], before_files: dict[s
     assert not crashed, f"{type(r.exception).__name__}: {r.exception}\n{r.output}"
     assert "Traceback" not in r.output
     # --hypothesis-show-statistics counts them: how many inputs trained, how many were refused
-    event("a run that works" if r.exit_code == 0 else "refused")
+    with suppress(InvalidArgument):  # outside a hypothesis test there are no events
+        event("a run that works" if r.exit_code == 0 else "refused")
     if r.exit_code == 2:
         lines = r.stderr.splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
@@ -550,9 +552,6 @@ CONFIG_FOUND = {
 }
 
 
-@pytest.mark.xfail(
-    strict=True, reason="dqnrobot/config.py: apply_layer, _method_layers, _read_toml (reported)"
-)
 @pytest.mark.parametrize("text", list(CONFIG_FOUND.values()), ids=list(CONFIG_FOUND))
 def test_method_files_the_long_run_found(text: str) -> None:
     with workspace() as root:

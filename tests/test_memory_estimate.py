@@ -1,10 +1,12 @@
 """A run's memory estimate (dqnrobot/experiment/memory.py) against the peak RSS of real
 processes, and the sizes that cannot fit: each one ``error:`` line, exit code 2, nothing written.
 
-Measured in a fresh interpreter of its own (``_peak_rss``): its own peak (``RUSAGE_SELF``), so
-that neither this test process's other children nor a C++ compiler the kernels' first build may
-start count. ``DQNROBOT_MEMORY=long`` adds a real run that fills a replay memory of 50,000
-transitions (about 3 minutes on 2 cores).
+Measured in a fresh interpreter of its own (``_peak_rss``): its own peak, ``VmHWM`` of
+``/proc/self/status`` (the high-water mark of its memory since it started), so that neither this
+test process's other children nor a C++ compiler the kernels' first build may start count. (Not
+``getrusage``: Linux carries a process's ``ru_maxrss`` across ``exec``, so a child started by a
+test process of 700 MB reports at least 700 MB.) ``DQNROBOT_MEMORY=long`` adds a real run that
+fills a replay memory of 50,000 transitions (about 3 minutes on 2 cores) and one on a 30 m arena.
 """
 
 from __future__ import annotations
@@ -43,15 +45,27 @@ TINY = {
 TOLERANCE = 0.20
 
 #: A fresh interpreter that trains through the CLI in itself, then prints its own peak RSS.
-_MEASURE = """
-import resource, sys
+_HWM = """
+def hwm():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+"""
+_MEASURE = (
+    _HWM
+    + """
+import sys
 from dqnrobot.cli import app
 try:
     app(sys.argv[1:])
 except SystemExit as e:
     assert not e.code, e.code
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+print(hwm())
 """
+)
+pytestmark = pytest.mark.skipif(
+    not Path("/proc/self/status").is_file(), reason="VmHWM: Linux's /proc/self/status"
+)
 
 
 def _sets(keys: dict[str, object]) -> list[str]:
@@ -113,7 +127,7 @@ def test_a_replay_memory_counts_what_it_stores_not_its_capacity() -> None:
 
 def test_the_estimate_is_within_20_percent_of_a_real_run_s_peak(tmp_path: Path) -> None:
     """A run of a million transitions' capacity that stores twelve: the process and the target
-    cache's transition numbers (measured 538-544 MB, estimated 567 MB: Intel Xeon, 2 cores,
+    cache's transition numbers (measured 533 MB, estimated 566 MB: Intel Xeon, 2 cores,
     fp32-fast)."""
     keys = {**TINY, "replay_capacity": 1_000_000}
     measured = _peak_rss(tmp_path, keys)
@@ -121,15 +135,17 @@ def test_the_estimate_is_within_20_percent_of_a_real_run_s_peak(tmp_path: Path) 
     assert abs(estimated - measured) <= TOLERANCE * measured, (estimated, measured)
 
 
-_FILL = """
-import resource, sys
+_FILL = (
+    _HWM
+    + """
+import sys
 import numpy as np
 from dqnrobot.agent.replay import ReplayMemory
 
 capacity, steps = int(sys.argv[1]), int(sys.argv[2])
 m = ReplayMemory(capacity)
 frames = np.random.default_rng(0).integers(0, 256, size=(64, 30, 50), dtype=np.uint8)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+before = hwm()
 obs = np.stack([frames[0], frames[0]])
 for i in range(steps):  # episodes of 20 steps, the headroom's length
     nxt = np.stack([obs[1], frames[(i + 1) % 64]])
@@ -137,8 +153,9 @@ for i in range(steps):  # episodes of 20 steps, the headroom's length
     m.add(obs, 0, 0.0, nxt, end, False)
     obs = np.stack([nxt[1], nxt[1]]) if end else nxt
 state = m.state_dict()  # what a checkpoint copies
-print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024)
+print(hwm() - before)
 """
+)
 
 
 def test_the_replay_memory_and_its_checkpoint_copy_as_measured() -> None:
@@ -165,7 +182,7 @@ def test_the_replay_memory_and_its_checkpoint_copy_as_measured() -> None:
 )
 def test_a_run_whose_replay_memory_fills(tmp_path: Path) -> None:
     """A real run of 60,000 steps that fills a memory of 50,000 transitions and checkpoints it
-    (measured 689 MB peak RSS, estimated 711 MB, on an Intel Xeon with 2 cores, fp32-fast)."""
+    (measured 684 MB peak RSS, estimated 710 MB, on an Intel Xeon with 2 cores, fp32-fast)."""
     keys = {**TINY, "warmup_steps": 60_000, "replay_capacity": 50_000, "batch_size": 32}
     measured = _peak_rss(tmp_path, keys)
     estimated = _estimate(keys).peak
@@ -177,7 +194,7 @@ def test_a_run_whose_replay_memory_fills(tmp_path: Path) -> None:
 )
 def test_a_run_on_the_largest_arena(tmp_path: Path) -> None:
     """A tiny run on a 30 m x 30 m arena: its floor picture of 3,000 x 3,000 pixels (27 MB), in
-    the course and in each world's camera (measured 573 MB, estimated 634 MB)."""
+    the course and in each world's camera (measured 576 MB, estimated 634 MB)."""
     from dqnrobot.world.track import load_track
 
     course = _course(tmp_path, "arena = [3.0, 3.0]", "arena = [30.0, 30.0]").split("=", 1)[1]
@@ -383,3 +400,32 @@ def test_a_ray_run_no_node_can_hold_is_refused(monkeypatch: pytest.MonkeyPatch) 
     )
     monkeypatch.setattr(ray, "nodes", lambda: [{"Alive": True, "Resources": {"CPU": 1.0}}])
     assert check_node_memory([job], {job.key: 3 * memory.GB}) is False  # nothing to go by
+
+
+def test_what_the_machine_has_is_read_from_meminfo_and_the_cgroup(tmp_path: Path) -> None:
+    """MemAvailable, and a container's limit less its usage (page cache that can be dropped
+    counted as free), cgroup v2 and v1; no limit reads None."""
+    info = tmp_path / "meminfo"
+    info.write_text("MemTotal:  24683724 kB\nMemAvailable:  23167280 kB\nHugePages_Total: 0\n")
+    assert memory._meminfo(info) == {
+        "MemTotal": 24683724 * 1024,
+        "MemAvailable": 23167280 * 1024,
+        "HugePages_Total": 0,
+    }
+    v2 = tmp_path / "v2"
+    v2.mkdir()
+    (v2 / "cgroup.controllers").write_text("cpu memory\n")
+    (v2 / "memory.max").write_text(f"{4 * memory.GB}\n")
+    (v2 / "memory.current").write_text(f"{3 * memory.GB}\n")
+    (v2 / "memory.stat").write_text(f"anon 5\ninactive_file {memory.MB}\n")
+    assert memory._cgroup_available(v2) == memory.GB + memory.MB
+    (v2 / "memory.max").write_text("max\n")
+    assert memory._cgroup_available(v2) is None
+    v1 = tmp_path / "v1" / "memory"
+    v1.mkdir(parents=True)
+    (v1 / "memory.limit_in_bytes").write_text(f"{2 * memory.GB}\n")
+    (v1 / "memory.usage_in_bytes").write_text(f"{memory.GB}\n")
+    (v1 / "memory.stat").write_text(f"total_inactive_file {2 * memory.MB}\n")
+    assert memory._cgroup_available(v1.parent) == memory.GB + 2 * memory.MB
+    (v1 / "memory.limit_in_bytes").write_text("9223372036854771712\n")  # v1's "no limit"
+    assert memory._cgroup_available(v1.parent) is None

@@ -340,7 +340,7 @@ def test_a_run_that_fails_only_on_the_worker_is_one_line_and_the_others_finish(
     lines = err.strip().splitlines()
     failed = [ln for ln in lines if ln.startswith("ringed seed 0 failed: ")]
     assert len(failed) == 1, lines
-    assert f"course file not found: {ring}" in failed[0] and "(on Ray node " in failed[0]
+    assert f"course file not found: {str(ring)!r}" in failed[0] and "(on Ray node " in failed[0]
     assert lines[-1] == "error: 1 of 2 runs failed: ringed seed 0"
     assert "Traceback" not in err
     _same_as_local(out, local, range(1))

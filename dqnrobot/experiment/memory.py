@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import math
 import os
-import resource
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -300,6 +299,10 @@ def reservable_memory() -> Available | None:
         found = Available(info["CommitLimit"] - info["Committed_AS"], "the commit limit left")
     elif mode != 1 and "MemTotal" in info:
         found = Available(info["MemTotal"] + info.get("SwapTotal", 0), "its memory and swap")
+    try:
+        import resource  # POSIX only
+    except ImportError:
+        return found
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft != resource.RLIM_INFINITY:
         left = max(0, soft - PROCESS_ADDRESS_SPACE)
