@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import signal
+import subprocess
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -131,3 +134,19 @@ headings = [0, 180]
 positions = [[1.5, 0.4], [2.6, 1.5]]
 headings = [0, 180]
 """
+
+
+def kill_after_first_checkpoint(cmd: list[str], rdir: Path, after: float = 0.4) -> None:
+    """Start ``cmd`` (a run into the run folder ``rdir``), wait for its first checkpoint, let it
+    write ``after`` seconds more (rows a resume must cut off), then kill it hard (SIGKILL)."""
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while not (rdir / "checkpoint.pt").is_file():
+        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    time.sleep(after)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (rdir / "DONE").exists()

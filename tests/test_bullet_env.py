@@ -3,9 +3,7 @@ quiet output, and a run in it that is killed and resumes to the same results."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
-import time
 import warnings
 from pathlib import Path
 
@@ -14,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
-from helpers import TIMES, csv_rows, run_command
+from helpers import TIMES, csv_rows, kill_after_first_checkpoint, run_command
 from protocols import THREE_TESTS_NO_PROBE, as_sets
 
 import dqnrobot  # noqa: F401  (registers the ids)
@@ -82,16 +80,7 @@ def test_a_killed_3d_run_resumes_to_the_uninterrupted_results(tmp_path: Path) ->
     out = tmp_path / "killed"
     rdir = out / "method-d" / "seed-0"
     cmd = run_command(out, "method-d", "--seed", "0", sets=SETS)
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 240
-    while not (rdir / "checkpoint.pt").is_file():
-        assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    assert not (rdir / "DONE").exists()
+    kill_after_first_checkpoint(cmd, rdir, after=0.3)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     ref = whole / "method-d" / "seed-0"

@@ -8,13 +8,19 @@ import random
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from helpers import TIMES, csv_rows, files_digest, run_command, run_in_process
+from helpers import (
+    TIMES,
+    csv_rows,
+    files_digest,
+    kill_after_first_checkpoint,
+    run_command,
+    run_in_process,
+)
 from protocols import FOUR_TESTS, as_sets
 
 from dqnrobot import layout
@@ -48,18 +54,7 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
 ) -> None:
     rdir = tmp_path / "method-d" / "seed-0"
     cmd = run_command(tmp_path, *METHOD_D_SEED_0, sets=SETS)
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 240
-    while not (rdir / "checkpoint.pt").is_file():
-        assert proc.poll() is None, proc.stderr.read().decode()
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    # Let it write rows past the checkpoint (which the resume must cut off), then kill it hard.
-    time.sleep(0.4)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL
-    assert not (rdir / "DONE").exists()
+    kill_after_first_checkpoint(cmd, rdir)
     ckpt = load_checkpoint(rdir / "checkpoint.pt")
     assert 250 <= ckpt["step"] < 400
 

@@ -58,7 +58,7 @@ from dqnrobot.world.bullet_build import GROUP_ROBOT, GROUP_WALLS, ROBOT_MASK, bu
 from dqnrobot.world.camera import IMAGE_HEIGHT, IMAGE_WIDTH, WALL_RGB, MountGeometry
 from dqnrobot.world.physics import RobotSpec, wrap_angle
 from dqnrobot.world.sensors import NUM_SENSORS, SENSOR_ANGLES, SENSOR_MAX, SENSOR_MIN
-from dqnrobot.world.track import FLOOR_GRAY
+from dqnrobot.world.track import floor_picture
 
 if TYPE_CHECKING:
     from dqnrobot.world.track import Pose, Track
@@ -177,10 +177,7 @@ class BulletWorld:
         self.geometry = geometry
         self.options = options
         self._slip = float(options.wheel_slip)
-        floor = track.floor
-        if not center_line:
-            floor = np.empty_like(floor)
-            floor[...] = np.array(FLOOR_GRAY, dtype=np.uint8)
+        floor = floor_picture(track, center_line)
         with quiet_c_stdout():
             self._client: Any = BulletClient(connection_mode=p.DIRECT)
         c = self._client

@@ -22,7 +22,7 @@ from dqnrobot.world.base import WorldOptions
 from dqnrobot.world.camera import Camera, MountGeometry
 from dqnrobot.world.physics import Physics, RobotSpec
 from dqnrobot.world.sensors import read_sensors
-from dqnrobot.world.track import FLOOR_GRAY, Pose, Track
+from dqnrobot.world.track import Pose, Track, floor_picture
 
 
 class PymunkWorld:
@@ -46,10 +46,7 @@ class PymunkWorld:
     ) -> None:
         self.spec = spec
         self.track = track
-        floor = track.floor
-        if not center_line:
-            floor = np.empty_like(floor)
-            floor[...] = np.array(FLOOR_GRAY, dtype=np.uint8)
+        floor = floor_picture(track, center_line)
         self.camera = Camera(
             geometry.mount,
             track.walls,

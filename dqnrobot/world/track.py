@@ -172,6 +172,21 @@ class Track:
         return 1.0 / np.maximum((d * d).sum(axis=1), 1e-18)
 
 
+def floor_picture(track: Track, center_line: bool = True) -> np.ndarray:
+    """The floor picture a world paints: the course's, or with ``center_line`` False the same
+    size in plain road gray (the camera study's road without its line).
+
+    Args:
+        track: the course.
+        center_line: paint the white center line.
+    """
+    if center_line:
+        return track.floor
+    plain = np.empty_like(track.floor)
+    plain[...] = np.array(FLOOR_GRAY, dtype=np.uint8)
+    return plain
+
+
 def track_names() -> list[str]:
     """Names of the courses shipped with the package (``dqnrobot/tracks/*.toml``)."""
     folder = resources.files("dqnrobot") / "tracks"
