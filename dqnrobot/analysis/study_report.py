@@ -202,6 +202,30 @@ def _view_rows(study: Study, study_out: Path) -> list[str]:
     return rows
 
 
+def _repeat_section(
+    study: Study, study_out: Path, claims: dict[str, dict[str, Claim | None]]
+) -> list[str]:
+    """STUDY.md's paragraph and table of runs that repeat each other (:func:`_repeat_rows`),
+    or nothing when no runs do."""
+    repeats = _repeat_rows(study, study_out, claims)
+    if not repeats:
+        return []
+    return [
+        "Runs that repeat each other: a run of one method that repeats the run of the same "
+        "seed of the other row for row (evals.csv and the probe, the clock aside) is one "
+        "measurement, not two, over the tests it repeats. A (c) run can repeat the (b) run of "
+        "its seed until its best-target reuse first fires (test 1 always: reuse acts only "
+        "after a test). Per seed, how many of the claim's tests the two runs share "
+        f'(a claim whose runs are the same over all its tests reads "{stats.SAME_RUNS}" '
+        "above):",
+        "",
+        "| cell | claim | methods | tests | tests the same, per seed |",
+        "|---|---|---|---|---|",
+        *repeats,
+        "",
+    ]
+
+
 def render_study(study: Study, study_out: Path) -> str:
     """The markdown of STUDY.md (see :func:`write_study_report`)."""
     all_claims = {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
@@ -267,22 +291,7 @@ def render_study(study: Study, study_out: Path) -> str:
         "—: the cell has no finished runs of every method the claim compares.",
         "",
     ]
-    repeats = _repeat_rows(study, study_out, all_claims)
-    if repeats:
-        lines += [
-            "Runs that repeat each other: a run of one method that repeats the run of the same "
-            "seed of the other row for row (evals.csv and the probe, the clock aside) is one "
-            "measurement, not two, over the tests it repeats. A (c) run can repeat the (b) run of "
-            "its seed until its best-target reuse first fires (test 1 always: reuse acts only "
-            "after a test). Per seed, how many of the claim's tests the two runs share "
-            f'(a claim whose runs are the same over all its tests reads "{stats.SAME_RUNS}" '
-            "above):",
-            "",
-            "| cell | claim | methods | tests | tests the same, per seed |",
-            "|---|---|---|---|---|",
-            *repeats,
-            "",
-        ]
+    lines += _repeat_section(study, study_out, all_claims)
     lines += [
         "## Scores per cell and method",
         "",
