@@ -12,6 +12,7 @@ it from here (docs/ARCHITECTURE.md, "Results layout")::
         target.pt          the final target network: weights only, bfloat16, compressed
         model.pt           every network in float32: online, target, best target (never published)
         checkpoint.pt      everything a resume needs, replay memory included (never published)
+        machines.csv       one row per process that trained the run: where each part ran
         events.out.tfevents.dqnrobot   the live curves, with --tensorboard (never published)
         DONE               written last
     <results>/<method>/eval-<track>.csv (+ eval-<track>-trajectories.csv, Experiment 2)
@@ -42,6 +43,7 @@ TARGET_PT = "target.pt"
 MODEL_PT = "model.pt"
 CHECKPOINT_PT = "checkpoint.pt"
 DONE = "DONE"
+MACHINES_CSV = "machines.csv"
 #: The run's TensorBoard event file (``dqnrobot run --tensorboard``, experiment/live.py): a fixed
 #: name, so a resume cuts it back like a CSV log and the Ray backend syncs it like one.
 EVENTS_FILE = "events.out.tfevents.dqnrobot"
@@ -93,6 +95,9 @@ TRAJECTORY_COLUMNS = (
     "min_sensor",
     *Q_COLUMNS,
 )
+#: One row per process that trained the run (experiment/machines.py): the step it began at and
+#: what computed it.
+MACHINE_COLUMNS = ("step", "arch", "cpu", "features", "torch", "engine")
 #: Decimals of a trajectory row's pose (m, rad) and minimum sensor reading (m): a tenth of a
 #: millimetre (0.1 mrad), far finer than anything drawn or tested (the robot moves 5 cm a step);
 #: 4 rather than 6 cuts a compressed trajectories file by a fifth, for the 60 MB of results.

@@ -483,6 +483,7 @@ def test_every_kernel_passes_its_self_check_or_says_why_not() -> None:
 
 def test_a_kernel_that_differs_is_named_once_and_left_out(monkeypatch) -> None:
     monkeypatch.setitem(CHECKS, "pool_relu", lambda: "forward differ")
+    monkeypatch.setattr(checks, "_warned", set())
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         results = checks.run_checks()
@@ -493,6 +494,26 @@ def test_a_kernel_that_differs_is_named_once_and_left_out(monkeypatch) -> None:
     assert not checks.ok("pool_relu")
     x = torch.randn(2, 3, 4, 4).contiguous(memory_format=CL)
     assert torch.equal(ops.pool_relu(x), _torch_pool_relu(x))
+
+
+def test_a_differing_kernel_is_named_only_when_a_caller_asks_for_it(monkeypatch) -> None:
+    # the bf16 engine's first_conv differs on a CPU that emulates bf16: an fp32 run, which asks
+    # only for the fp32 kernels, must not warn about it; asking for it warns once, then not again
+    monkeypatch.setattr(checks, "_warned", set())
+    results = checks.run_checks(warn=False)
+    results["first_conv"] = "weight_grad differ"
+    monkeypatch.setattr(checks, "_results", results)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        checks.ok("scale_pixels")
+        assert not [w for w in caught if "first_conv" in str(w.message)]
+        assert not checks.ok("first_conv")
+        assert not checks.ok("first_conv", "scale_pixels")
+    lines = [str(w.message) for w in caught if "first_conv" in str(w.message)]
+    assert lines == [
+        "fast-path kernel first_conv differs from the PyTorch operators here "
+        "(weight_grad differ); using the operators"
+    ]
 
 
 def test_the_build_name_carries_the_torch_version_and_its_place(monkeypatch) -> None:

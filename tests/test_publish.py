@@ -28,6 +28,7 @@ SETS = as_sets(TWO_SHORT_TESTS)  # 2 tests of a few dozen steps, the probe on
 _PUBLISHED = (
     "config.json",
     "evals.csv",
+    "machines.csv",
     "target.pt",
     "DONE",
     "train.csv.xz",

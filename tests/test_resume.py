@@ -24,6 +24,7 @@ from helpers import (
 from protocols import FOUR_TESTS, as_sets
 
 from dqnrobot import layout
+from dqnrobot.agent.engine.cpuinfo import cpu_identity
 from dqnrobot.errors import DqnRobotError
 from dqnrobot.experiment.files import (
     CsvLog,
@@ -32,6 +33,7 @@ from dqnrobot.experiment.files import (
     atomic_write_text,
     truncate_to,
 )
+from dqnrobot.experiment.machines import machines_of
 from dqnrobot.experiment.saved_state import load_checkpoint, save_checkpoint
 
 # 4 tests: the first checkpoint comes at step 250, then 150 more steps to kill in.
@@ -57,10 +59,22 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
     kill_after_first_checkpoint(cmd, rdir)
     ckpt = load_checkpoint(rdir / "checkpoint.pt")
     assert 250 <= ckpt["step"] < 400
+    # As if the first part had run on another CPU: the resume must say so, and record both
+    (first,) = machines_of(rdir)
+    assert first["step"] == "0" and first["cpu"] == cpu_identity()
+    foreign = {**first, "cpu": "AMD EPYC 7B13 (family 25 model 1)", "features": "AVX2+FMA"}
+    (rdir / layout.MACHINES_CSV).write_text(
+        ",".join(layout.MACHINE_COLUMNS) + "\n" + ",".join(foreign.values()) + "\n"
+    )
 
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert (rdir / "DONE").is_file()
+    said = [line for line in (r.stdout + r.stderr).splitlines() if "another machine" in line]
+    assert len(said) == 1 and "AMD EPYC 7B13" in said[0] and f"step {ckpt['step']:,}" in said[0]
+    assert [m["step"] for m in machines_of(rdir)] == ["0", str(ckpt["step"])]
+    assert machines_of(rdir)[1] == {**first, "step": str(ckpt["step"])}
+    assert [m["step"] for m in machines_of(uninterrupted)] == ["0"]
     for name in ("evals.csv", "train.csv", "trajectories.csv"):
         assert csv_rows(rdir / name) == csv_rows(uninterrupted / name), name
     # the probe's rows too, but for its wall times

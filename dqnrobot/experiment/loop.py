@@ -41,6 +41,7 @@ from dqnrobot.experiment.files import (
     atomic_write_text,
     truncate_to,
 )
+from dqnrobot.experiment.machines import record_machine
 from dqnrobot.experiment.precision import pin_precision
 from dqnrobot.experiment.probe import probe_score, run_probe
 from dqnrobot.experiment.record import (
@@ -63,7 +64,8 @@ if TYPE_CHECKING:
     from dqnrobot.experiment.live import LiveCurves
 
 #: Progress callback: receives a dict with ``seed, step, total_steps, test, num_tests,
-#: last_reward, steps_per_s`` (and ``event``: "start", "step", "test" or "done").
+#: last_reward, steps_per_s`` (and ``event``: "start", "step", "test" or "done"; a "start" also
+#: ``other_machine``: None, or the line saying that a resume runs on another machine).
 Progress = Callable[[dict[str, Any]], None]
 
 #: How often (in environment steps) the progress callback hears of the step counter.
@@ -314,7 +316,7 @@ def _open_run_folder(
     if ckpt is None:
         faults.check_fresh(run_dir)  # a deleted checkpoint is no reason to start afresh
         # No checkpoint: whatever rows a killed first attempt left are thrown away.
-        for name in [*log_names, layout.EVENTS_FILE]:
+        for name in [*log_names, layout.EVENTS_FILE, layout.MACHINES_CSV]:
             (run_dir / name).unlink(missing_ok=True)
         engine = engine_record(learner, requested)
         atomic_write_json(
@@ -353,6 +355,7 @@ class _Session:
     live: LiveCurves | None  #: the TensorBoard curves (``--tensorboard``), or None
     elapsed_before: float  #: seconds trained by the processes before this one
     step_at_start: int  #: the step this process began at
+    other_machine: str | None  #: a resume on another machine: what differs (machines.py)
     t0: float = field(default_factory=time.monotonic)
 
     def elapsed(self) -> float:
@@ -374,6 +377,7 @@ class _Session:
                 "num_tests": self.config.num_tests,
                 "last_reward": run.last_reward,
                 "steps_per_s": (run.step - self.step_at_start) / dt if dt > 0 else 0.0,
+                **({"other_machine": self.other_machine} if event == "start" else {}),
             }
         )
 
@@ -441,6 +445,7 @@ def _session(
         run = _Counters()
     else:
         obs, run = _restore_state(ckpt, pieces)
+    other_machine = record_machine(run_dir, run.step, pieces.learner.engine.describe())
     live = None
     if tensorboard:
         from dqnrobot.experiment.live import LiveCurves
@@ -459,6 +464,7 @@ def _session(
         live,
         elapsed_before=run.elapsed_before,
         step_at_start=run.step,
+        other_machine=other_machine,
     )
     try:
         yield session, run, obs

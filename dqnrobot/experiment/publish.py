@@ -3,10 +3,11 @@
 
 A published run folder holds what the report, the figures, ``evaluate`` and ``video`` need, and
 nothing a resume needs: ``config.json``, ``evals.csv``, ``DONE``, ``target.pt`` (the final
-target network, bfloat16 weights only) and the per-step logs compressed (``train.csv.xz``,
-``trajectories.csv.xz``, ``probe.csv.xz``); a method folder's ``eval-<track>-trajectories.csv``
-is compressed the same way. ``checkpoint.pt`` (the replay memory) stays where it is and is
-ignored by git. A published run still counts as finished for ``run`` and ``study``: they skip it.
+target network, bfloat16 weights only), ``machines.csv`` (where each part of the run ran) and
+the per-step logs compressed (``train.csv.xz``, ``trajectories.csv.xz``, ``probe.csv.xz``); a
+method folder's ``eval-<track>-trajectories.csv`` is compressed the same way. ``checkpoint.pt``
+(the replay memory) stays where it is and is ignored by git. A published run still counts as
+finished for ``run`` and ``study``: they skip it.
 
 A seed folder may be a symbolic link to a finished run elsewhere: a study cell whose run is, config
 for config, another cell's (``scripts/studies.sh`` links it rather than training it twice). Git
@@ -99,7 +100,13 @@ def publish_run(rdir: Path) -> list[Path]:
     for name in COMPRESSED_LOGS:
         if (rdir / name).is_file():
             compress_file(rdir / name)
-    names = (layout.CONFIG_JSON, layout.EVALS_CSV, layout.TARGET_PT, layout.DONE)
+    names = (
+        layout.CONFIG_JSON,
+        layout.EVALS_CSV,
+        layout.MACHINES_CSV,
+        layout.TARGET_PT,
+        layout.DONE,
+    )
     files = [rdir / n for n in names]
     files += [layout.compressed(rdir / n) for n in COMPRESSED_LOGS]
     return [f for f in files if f.is_file()]

@@ -7,7 +7,8 @@ engine's layer gradients, whose sums run in another order: it is held to float32
 bound against float64 sums instead): the AMX ones follow the order of
 sums of particular oneDNN kernels (docs/choices/speed.md), which another torch may change
 (``dqnrobot bench orders`` finds those orders again: engine/orders/). A kernel that differs in
-any bit is not used, with one warning line naming it, and its caller takes the operators.
+any bit is not used and its caller takes the operators; one warning line names it the first time
+a caller asks for it (so an fp32 run does not warn about a bf16 kernel it would never call).
 ``dqnrobot bench verify`` runs the checks and prints one line per kernel.
 """
 
@@ -29,15 +30,27 @@ AMX_ENABLED = switches.on("DQNROBOT_AMX")
 _CL = torch.channels_last
 
 _results: dict[str, str] | None = None  # check name -> "ok" | why not
+_warned: set[str] = set()  # the differing kernels already named in this process
+# Why a check did not run (nothing to match here): no warning for these
+_NO_TILES = "no AMX-BF16 on this CPU (or the OS denies the tile state)"
+_AMX_CAPPED = "no AMX: capped (ONEDNN_MAX_CPU_ISA, ATEN_CPU_CAPABILITY, DQNROBOT_AMX)"
+_NO_VMS_SQRT = "this torch has no MKL vmsSqrt to reproduce"
+_SKIPS = (_NO_TILES, _AMX_CAPPED, _NO_VMS_SQRT, "not built")
 
 
 # ---------------------------------------------------------------------------- which run
 def ok(*names: str) -> bool:
     """True when the kernels of every named check are built and passed their check here (and,
-    for the AMX ones, ``AMX_ENABLED``)."""
+    for the AMX ones, ``AMX_ENABLED``). A named kernel that differs is named in one warning line,
+    the first time a caller asks for it: a kernel nobody here would use (the bf16 engine's, in an
+    fp32 run) is not worth a warning."""
     if kernels.module() is None:
         return False
     results = check_results()
+    for name in names:
+        outcome = results.get(name, "ok")
+        if outcome != "ok" and outcome not in _SKIPS:
+            _warn_once(name, outcome)
     return all(results.get(n) == "ok" and (AMX_ENABLED or n not in _AMX_CHECKS) for n in names)
 
 
@@ -45,8 +58,20 @@ def check_results() -> dict[str, str]:
     """Each check's outcome, run once per process: ``"ok"``, or why its kernels are not used."""
     global _results
     if _results is None:
-        _results = run_checks()
+        _results = run_checks(warn=False)
     return _results
+
+
+def _warn_once(name: str, differs: str) -> None:
+    if name in _warned:
+        return
+    _warned.add(name)
+    warnings.warn(
+        f"fast-path kernel {name} differs from the PyTorch operators here ({differs}); "
+        "using the operators",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 def run_checks(warn: bool = True) -> dict[str, str]:
@@ -58,15 +83,15 @@ def run_checks(warn: bool = True) -> dict[str, str]:
     results = {}
     for name, check in CHECKS.items():
         if name in _AMX_CHECKS and not ext.first_layer_ready():
-            results[name] = "no AMX-BF16 on this CPU (or the OS denies the tile state)"
+            results[name] = _NO_TILES
             continue
         if name in _AMX_CHECKS and not cpu_features()["AMX-BF16"]:
             # ONEDNN_MAX_CPU_ISA / ATEN_CPU_CAPABILITY below AMX: the operators the kernel
             # follows are then not oneDNN's AMX ones, so there is nothing to match
-            results[name] = "no AMX: capped (ONEDNN_MAX_CPU_ISA, ATEN_CPU_CAPABILITY, DQNROBOT_AMX)"
+            results[name] = _AMX_CAPPED
             continue
         if name.startswith("rmsprop") and not ext.rmsprop_ready():
-            results[name] = "this torch has no MKL vmsSqrt to reproduce"
+            results[name] = _NO_VMS_SQRT
             continue
         try:
             with torch.no_grad():
@@ -75,12 +100,7 @@ def run_checks(warn: bool = True) -> dict[str, str]:
             differs = f"raised {type(e).__name__}: {str(e).strip().splitlines()[0]}"
         results[name] = differs or "ok"
         if differs and warn:
-            warnings.warn(
-                f"fast-path kernel {name} differs from the PyTorch operators here ({differs}); "
-                "using the operators",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+            _warn_once(name, differs)
     return results
 
 

@@ -50,6 +50,26 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_identity() -> str:
+    """The CPU's model name with what tells apart CPUs of one name (a VM's "Intel(R) Xeon(R)
+    Processor" may be an Ice Lake or a Sapphire Rapids): x86 ``family F model M``, aarch64
+    ``implementer 0xI part 0xP``, from ``/proc/cpuinfo``'s first processor."""
+    fields: dict[str, str] = {}
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if not line.strip():
+                if fields:
+                    break  # the first processor's block is enough
+                continue
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+    keys = (("cpu family", "family"), ("model", "model"), ("CPU implementer", "implementer"))
+    parts = [f"{name} {fields[key]}" for key, name in keys if key in fields]
+    if "CPU part" in fields:
+        parts.append(f"part {fields['CPU part']}")
+    return f"{cpu_model()} ({' '.join(parts)})" if parts else cpu_model()
+
+
 def cpu_features() -> dict[str, bool]:
     """Each of :data:`FEATURES` (by its user-facing name): present on this CPU and not capped by
     ``ONEDNN_MAX_CPU_ISA`` / ``ATEN_CPU_CAPABILITY`` / ``DQNROBOT_AMX=0``."""

@@ -106,11 +106,14 @@ class Bars:
         """
         if d.get("event") == "start" and d.get("step", 0) > 0:
             # A run that resumes says from where: a rerun after a crash shows what was kept.
-            line = f"{key}: resumed from its checkpoint of test {d['test']} (step {d['step']})"
-            if self.enabled:
-                self.progress.console.print(line)
-            else:
-                say(line)
+            lines = [f"{key}: resumed from its checkpoint of test {d['test']} (step {d['step']})"]
+            if d.get("other_machine"):
+                lines.append(f"{key}: {d['other_machine']}")
+            for line in lines:
+                if self.enabled:
+                    self.progress.console.print(line)
+                else:
+                    say(line)
         if not self.enabled:
             return
         task = self.tasks[key]
