@@ -182,6 +182,32 @@ def test_a_linked_run_is_published_where_it_lives_skipped_and_moved_aside_alone(
     assert files_digest(tmp_path / "base") == before
 
 
+def test_a_study_publishes_the_test_run_steps_of_method_d_only(
+    trained: Path, tmp_path: Path
+) -> None:
+    # No study report reads another method's trajectories.csv (C7 reads (d)'s): 0.1 MB a run
+    from dqnrobot.analysis.experiment2 import ANALYSED_METHOD
+    from dqnrobot.experiment.publish import STUDY_TRAJECTORY_METHODS
+
+    assert STUDY_TRAJECTORY_METHODS == (ANALYSED_METHOD,)
+    study = tmp_path / "study"
+    (study / "cell").mkdir(parents=True)
+    (study / "study.toml").write_text('protocol = "paper"\n')
+    for method in ("method-c", "method-d"):
+        shutil.copytree(trained / "method-c" / "seed-0", study / "cell" / method / "seed-0")
+    done = publish(study)
+    listed = {p.relative_to(study).as_posix() for p in done.files}
+    assert "cell/method-d/seed-0/trajectories.csv.xz" in listed
+    assert "cell/method-c/seed-0/trajectories.csv.xz" not in listed
+    assert "cell/method-c/seed-0/train.csv.xz" in listed
+    # not listed, but kept on disk in published form
+    assert (study / "cell" / "method-c" / "seed-0" / "trajectories.csv.xz").is_file()
+    # the same run outside a study publishes every log
+    shutil.copytree(trained, tmp_path / "plain")
+    plain = publish(tmp_path / "plain")
+    assert tmp_path / "plain" / "method-c" / "seed-0" / "trajectories.csv.xz" in plain.files
+
+
 def test_unfinished_runs_are_left_alone_and_old_runs_get_their_target(
     trained: Path, tmp_path: Path
 ) -> None:

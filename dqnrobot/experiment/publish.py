@@ -9,6 +9,11 @@ method folder's ``eval-<track>-trajectories.csv`` is compressed the same way. ``
 (the replay memory) stays where it is and is ignored by git. A published run still counts as
 finished for ``run`` and ``study``: they skip it.
 
+A study's run (``<study>/<cell>/<method>/seed-<k>``, the study folder holding study.toml)
+publishes its per-step test-run log, ``trajectories.csv.xz``, only for the method whose steps a
+study report reads (:data:`STUDY_TRAJECTORY_METHODS`: C7's); the others' stay on disk, compressed,
+out of the list of files (about 0.1 MB a run, 8 MB of the 80 MB for the studies of 2026-12).
+
 A seed folder may be a symbolic link to a finished run elsewhere: a study cell whose run is, config
 for config, another cell's (``scripts/studies.sh`` links it rather than training it twice). Git
 stores the link; the run is published where it lives, and both go in the list of files.
@@ -32,6 +37,9 @@ from dqnrobot.experiment.saved_state import save_target_network
 
 #: The per-step logs of a run that are published compressed (the small ones stay plain).
 COMPRESSED_LOGS = (layout.TRAIN_CSV, layout.TRAJECTORIES_CSV, layout.PROBE_CSV)
+#: The methods whose per-step test-run logs a study publishes: C7 reads (d)'s steps
+#: (analysis/experiment2.py's ANALYSED_METHOD); no study report reads another's.
+STUDY_TRAJECTORY_METHODS = ("method-d",)
 _EVAL_TRAJECTORIES = re.compile(r"^eval-.+-trajectories\.csv$")
 _SEED_DIR = re.compile(r"^seed-\d+$")
 
@@ -108,8 +116,17 @@ def publish_run(rdir: Path) -> list[Path]:
         layout.DONE,
     )
     files = [rdir / n for n in names]
-    files += [layout.compressed(rdir / n) for n in COMPRESSED_LOGS]
+    logs = COMPRESSED_LOGS
+    if _in_study(rdir) and rdir.parent.name not in STUDY_TRAJECTORY_METHODS:
+        logs = tuple(n for n in logs if n != layout.TRAJECTORIES_CSV)
+    files += [layout.compressed(rdir / n) for n in logs]
     return [f for f in files if f.is_file()]
+
+
+def _in_study(rdir: Path) -> bool:
+    """Whether a run folder is a study cell's (``<study>/<cell>/<method>/seed-<k>``)."""
+    parents = Path(os.path.abspath(rdir)).parents
+    return len(parents) > 2 and (parents[2] / "study.toml").is_file()
 
 
 def _seed_folders(results: Path) -> tuple[list[Path], list[Path]]:
