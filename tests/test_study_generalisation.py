@@ -146,3 +146,32 @@ def test_a_shared_evaluation_is_a_link_and_publish_lists_both(
     assert (cell / "eval-concave.csv").is_symlink()  # not replaced by a copy
     c = claim_c6(out / "linked", [], method="method-b")
     assert c.estimate == claim_c6(out / "camera-ours", [], method="method-b").estimate
+
+
+def test_the_agreement_table_counts_each_claims_verdicts_over_the_cells_that_tested_it() -> None:
+    from dqnrobot.analysis import stats
+    from dqnrobot.analysis.claims import Claim
+    from dqnrobot.analysis.study_report import _agreement_section, verdicts_across_cells
+    from dqnrobot.experiment.study import Cell, Study
+
+    cells = [Cell(f"world-{w}", {"world": w}, [], ["method-a"]) for w in ("ours", "era", "3d")]
+    study = Study(Path("world.toml"), "world", "", "paper", [0, 1, 2], {}, {"world": {}}, cells)
+
+    def claim(key: str, verdict: str) -> Claim:
+        return Claim(key, "", "", verdict=verdict)
+
+    table = {c.name: dict.fromkeys(("C1", "C2", "C3", "C4", "C5", "C6", "C7")) for c in cells}
+    for name, v in zip(table, (stats.SUPPORTED, stats.SUPPORTED, stats.INCONCLUSIVE), strict=True):
+        table[name]["C1"] = claim("C1", v)
+        table[name]["C2"] = claim("C2", stats.NOT_SUPPORTED)
+    table["world-era"]["C3"] = claim("C3", stats.SUPPORTED)
+    assert verdicts_across_cells(study, table)["C1"] == {
+        "world-ours": stats.SUPPORTED,
+        "world-era": stats.SUPPORTED,
+        "world-3d": stats.INCONCLUSIVE,
+    }
+    rows = {line.split(" | ")[0]: line for line in _agreement_section(study, table) if "| C" in line}
+    assert rows["| C1"] == "| C1 | 3 | supported 2, inconclusive 1 | no |"
+    assert rows["| C2"] == "| C2 | 3 | not supported 3 | yes |"
+    assert rows["| C3"] == "| C3 | 1 | supported 1 | — |"
+    assert rows["| C4"] == "| C4 | 0 | — | — |"

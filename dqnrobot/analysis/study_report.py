@@ -227,9 +227,30 @@ def _repeat_section(
 
 
 def render_study(study: Study, study_out: Path) -> str:
-    """The markdown of STUDY.md (see :func:`write_study_report`)."""
+    """The markdown of STUDY.md (see :func:`write_study_report`): its sections in order."""
     all_claims = {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
-    factors = list(study.factors)
+    lines = [
+        *_header_section(study, study_out),
+        *_cells_section(study, study_out),
+        *_claims_section(study, all_claims),
+        *_agreement_section(study, all_claims),
+        *_repeat_section(study, study_out, all_claims),
+        *_scores_section(study, study_out),
+        *_experiment2_section(study, study_out),
+        *_view_section(study, study_out),
+        "",
+        "## Figures",
+        "",
+        "![claims x cells](figures/study_claims.png)",
+        "",
+        "![Fig. 8 per cell](figures/study_rewards.png)",
+        "",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _header_section(study: Study, study_out: Path) -> list[str]:
+    """The title, where the numbers come from, the study's description and protocol."""
     lines = [
         f"# Study `{study.name}`",
         "",
@@ -240,11 +261,19 @@ def render_study(study: Study, study_out: Path) -> str:
     ]
     if study.description:
         lines += [study.description.strip(), ""]
-    lines += [
+    return [
+        *lines,
         f"Protocol: {study.protocol or 'paper'}; keys of every cell: "
         + (", ".join(f"`{k} = {v!r}`" for k, v in study.base.items()) or "none")
         + f"; seeds {study.seeds[0]}–{study.seeds[-1]}.",
         "",
+    ]
+
+
+def _cells_section(study: Study, study_out: Path) -> list[str]:
+    """The cells, their levels and how many of their runs are finished; then each level's keys."""
+    factors = list(study.factors)
+    lines = [
         "## Cells",
         "",
         "| cell | " + " | ".join(factors) + " | methods | runs finished |",
@@ -263,7 +292,12 @@ def render_study(study: Study, study_out: Path) -> str:
         for lv, keys in levels.items():
             shown = ", ".join(f"`{k} = {v!r}`" for k, v in keys.items()) or "the defaults"
             lines.append(f"- {f} = {lv}: {shown}")
-    lines += [
+    return lines
+
+
+def _claims_section(study: Study, all_claims: dict[str, dict[str, Claim | None]]) -> list[str]:
+    """Claims x cells: each claim's verdict, estimate, CI and seeds in each cell."""
+    lines = [
         "",
         "## Claims x cells",
         "",
@@ -286,13 +320,49 @@ def render_study(study: Study, study_out: Path) -> str:
                 f"**{c.verdict}** {fmt(c.estimate, digits)} {fmt_ci(c.ci, digits)} ({c.seeds})"
             )
         lines.append(f"| {key} | " + " | ".join(row) + " |")
-    lines += [
+    return [*lines, "", "—: the cell has no finished runs of every method the claim compares.", ""]
+
+
+def verdicts_across_cells(
+    study: Study, all_claims: dict[str, dict[str, Claim | None]]
+) -> dict[str, dict[str, str]]:
+    """Per claim, the verdict in each cell that tested it ({claim: {cell name: verdict}}), in the
+    study's order of cells; a claim no cell tested maps to an empty dict."""
+    return {
+        key: {
+            cell.name: claim.verdict
+            for cell in study.cells
+            if (claim := all_claims[cell.name][key]) is not None
+        }
+        for key in CLAIM_KEYS
+    }
+
+
+def _agreement_section(study: Study, all_claims: dict[str, dict[str, Claim | None]]) -> list[str]:
+    """Does each claim's verdict hold in every cell? (Issue 35: "does its verdict hold in every
+    world?") One row per claim: the verdicts counted over the cells that tested it."""
+    if len(study.cells) < 2:
+        return []
+    lines = [
+        "## One verdict in every cell?",
         "",
-        "—: the cell has no finished runs of every method the claim compares.",
+        "Per claim, the verdicts of the table above counted over the cells that tested it, and "
+        "whether every one of them gave the same (—: fewer than two cells tested it).",
         "",
+        "| claim | cells that tested it | verdicts | the same in every cell |",
+        "|---|---|---|---|",
     ]
-    lines += _repeat_section(study, study_out, all_claims)
-    lines += [
+    for key, by_cell in verdicts_across_cells(study, all_claims).items():
+        verdicts = list(by_cell.values())
+        counted = ", ".join(f"{v} {verdicts.count(v)}" for v in dict.fromkeys(verdicts)) or "—"
+        same = "—" if len(verdicts) < 2 else "yes" if len(set(verdicts)) == 1 else "no"
+        lines.append(f"| {key} | {len(verdicts)} | {counted} | {same} |")
+    return [*lines, ""]
+
+
+def _scores_section(study: Study, study_out: Path) -> list[str]:
+    """Each cell's and method's IQM of its per-test score, with its CI, and the plain mean."""
+    lines = [
         "## Scores per cell and method",
         "",
         "IQM (interquartile mean over seeds x tests) of each test's score, with a 95 % "
@@ -308,65 +378,67 @@ def render_study(study: Study, study_out: Path) -> str:
                 f"{fmt(stats.iqm(matrix))} {fmt_ci(stats.iqm_ci(matrix))} | "
                 f"{fmt(float(np.nanmean(matrix)) if matrix.size else float('nan'))} |"
             )
-    gen, any_eval = _generalisation_rows(study, study_out)
-    if any_eval:
-        from dqnrobot.world.track import load_track
+    return lines
 
-        n_starts = len(load_track(TEST_COURSE).test_starts)
-        ceiling = 1 - len(reversal_starts(TEST_COURSE)) / n_starts
-        lines += [
-            "",
-            "## Experiment 2 in every cell",
-            "",
-            f"The final target network of every seed driven greedily from every test start of the "
-            f"{TEST_COURSE} course (`dqnrobot evaluate <method> --track {TEST_COURSE} --results "
-            "<cell folder>`, one episode per start), for every method: the collisions, and C6's "
-            "statistic and rule applied to the method's nets (the collision-free share, mean "
-            "over seeds, 95 % bootstrap CI; the verdict also needs the share of episodes using "
-            "both turn actions above 0.5; like C6 it counts every start, the ones only "
-            f"reversing survives too, so a net that never reverses reaches at most {ceiling:.2f}). "
-            "Where C5 has them (cells with (a)–(d)), the nets "
-            f"were driven on the {TRAINING_COURSE} course too: C5's per-seed collision share "
-            "from the test starts that need no reversing, mean over seeds.",
-            "",
-            f"| cell | method | collisions on {TEST_COURSE} | of them from the starts only "
-            f"reversing survives ({', '.join(map(str, reversal_starts(TEST_COURSE)))}) | C6: "
-            f"collision-free share [95 % CI] (seeds) | by C6's rule | {TRAINING_COURSE}: C5's "
-            "collision share [95 % CI] (seeds) |",
-            "|---|---|---|---|---|---|---|",
-            *gen,
-        ]
-    view = _view_rows(study, study_out)
-    if view:
-        lines += [
-            "",
-            "## What each camera sees",
-            "",
-            "The camera frame (RGB, 50 x 30) of each cell's and method's camera at every test "
-            f"start of the {' and '.join(VIEW_TRACKS)} courses, before any step; each pixel "
-            "counted as the class whose colour is nearest (`dqnrobot.analysis.camera_view`; "
-            "black is the walls and the background above them alike). Shares in % of all "
-            "pixels of the course's starts; frames without road: starts whose frame has no floor "
-            "or line pixel; above the horizon: the rows above the camera's "
-            "horizon, black from every pose (part of the wall share); nearest floor: how far "
-            "ahead of the body's centre the centre column first sees the floor.",
-            "",
-            "| cell | method | mount | course | "
-            + " | ".join(f"{c} %" for c in CLASSES)
-            + " | frames without road | above the horizon % | nearest floor (m) |",
-            "|---|---|---|---|" + "---|" * len(CLASSES) + "---|---|---|",
-            *view,
-        ]
-    lines += [
+
+def _experiment2_section(study: Study, study_out: Path) -> list[str]:
+    """Experiment 2 in every cell (:func:`_generalisation_rows`), or nothing when no cell's nets
+    were driven on the test course."""
+    gen, any_eval = _generalisation_rows(study, study_out)
+    if not any_eval:
+        return []
+    from dqnrobot.world.track import load_track
+
+    n_starts = len(load_track(TEST_COURSE).test_starts)
+    ceiling = 1 - len(reversal_starts(TEST_COURSE)) / n_starts
+    return [
         "",
-        "## Figures",
+        "## Experiment 2 in every cell",
         "",
-        "![claims x cells](figures/study_claims.png)",
+        f"The final target network of every seed driven greedily from every test start of the "
+        f"{TEST_COURSE} course (`dqnrobot evaluate <method> --track {TEST_COURSE} --results "
+        "<cell folder>`, one episode per start), for every method: the collisions, and C6's "
+        "statistic and rule applied to the method's nets (the collision-free share, mean "
+        "over seeds, 95 % bootstrap CI; the verdict also needs the share of episodes using "
+        "both turn actions above 0.5; like C6 it counts every start, the ones only "
+        f"reversing survives too, so a net that never reverses reaches at most {ceiling:.2f}). "
+        "Where C5 has them (cells with (a)–(d)), the nets "
+        f"were driven on the {TRAINING_COURSE} course too: C5's per-seed collision share "
+        "from the test starts that need no reversing, mean over seeds.",
         "",
-        "![Fig. 8 per cell](figures/study_rewards.png)",
-        "",
+        f"| cell | method | collisions on {TEST_COURSE} | of them from the starts only "
+        f"reversing survives ({', '.join(map(str, reversal_starts(TEST_COURSE)))}) | C6: "
+        f"collision-free share [95 % CI] (seeds) | by C6's rule | {TRAINING_COURSE}: C5's "
+        "collision share [95 % CI] (seeds) |",
+        "|---|---|---|---|---|---|---|",
+        *gen,
     ]
-    return "\n".join(lines) + "\n"
+
+
+def _view_section(study: Study, study_out: Path) -> list[str]:
+    """What each cell's camera sees (:func:`_view_rows`), or nothing where every cell sees alike."""
+    view = _view_rows(study, study_out)
+    if not view:
+        return []
+    return [
+        "",
+        "## What each camera sees",
+        "",
+        "The camera frame (RGB, 50 x 30) of each cell's and method's camera at every test "
+        f"start of the {' and '.join(VIEW_TRACKS)} courses, before any step; each pixel "
+        "counted as the class whose colour is nearest (`dqnrobot.analysis.camera_view`; "
+        "black is the walls and the background above them alike). Shares in % of all "
+        "pixels of the course's starts; frames without road: starts whose frame has no floor "
+        "or line pixel; above the horizon: the rows above the camera's "
+        "horizon, black from every pose (part of the wall share); nearest floor: how far "
+        "ahead of the body's centre the centre column first sees the floor.",
+        "",
+        "| cell | method | mount | course | "
+        + " | ".join(f"{c} %" for c in CLASSES)
+        + " | frames without road | above the horizon % | nearest floor (m) |",
+        "|---|---|---|---|" + "---|" * len(CLASSES) + "---|---|---|",
+        *view,
+    ]
 
 
 def plot_study(study: Study, study_out: Path) -> list[Path]:
