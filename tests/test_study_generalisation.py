@@ -170,7 +170,8 @@ def test_the_agreement_table_counts_each_claims_verdicts_over_the_cells_that_tes
         "world-era": stats.SUPPORTED,
         "world-3d": stats.INCONCLUSIVE,
     }
-    rows = {line.split(" | ")[0]: line for line in _agreement_section(study, table) if "| C" in line}
+    section = _agreement_section(study, table)
+    rows = {line.split(" | ")[0]: line for line in section if line.startswith("| C")}
     assert rows["| C1"] == "| C1 | 3 | supported 2, inconclusive 1 | no |"
     assert rows["| C2"] == "| C2 | 3 | not supported 3 | yes |"
     assert rows["| C3"] == "| C3 | 1 | supported 1 | — |"
