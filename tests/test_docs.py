@@ -774,3 +774,19 @@ def test_readme_quotes_the_worlds_likeness_as_measured() -> None:
     sensors = sensors_side_by_side(track="figure8")["max_difference"]
     assert f"agree in {100 * agreement:.1f} % of their pixels' classes" in text
     assert f"distance sensors within {1000 * sensors:.2f} mm" in text
+
+
+def test_readme_counts_the_world_studys_finished_runs_as_committed() -> None:
+    """The README's count of the world study's finished runs: the published seed folders with
+    DONE under results/studies/world, of the grid its study file plans."""
+    import re
+
+    from dqnrobot.experiment.study import load_study
+
+    study = load_study("world")
+    planned = sum(len(c.methods) for c in study.cells) * len(study.seeds)
+    done = len(list((REPO / "results" / "studies" / "world").glob("*/*/seed-*/DONE")))
+    text = " ".join(README.read_text().split())
+    match = re.search(r"(\d+) of its (\d+) runs are finished and published", text)
+    assert match, "the README says how many of the world study's runs are finished"
+    assert (int(match[1]), int(match[2])) == (done, planned)

@@ -29,6 +29,7 @@ _SYNC_ORDER = (
     layout.TRAJECTORIES_CSV,
     layout.PROBE_CSV,
     layout.EVENTS_FILE,
+    layout.MACHINES_CSV,
     layout.CHECKPOINT_PT,
 )
 #: ... and at the end; DONE last of all.
@@ -248,8 +249,7 @@ def run(
             stay on loopback, or a run needs more memory than any node has.
     """
     import ray
-    import ray.exceptions
-    from ray.util.queue import Empty, Queue
+    from ray.util.queue import Queue
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     started_here = init(address)
@@ -263,101 +263,152 @@ def run(
         # it (they are sent out again), never the driver's way of hearing from the others.
         here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
         q = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": here})
-        task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
-        tries: dict[str, int] = {}
+        runs = _RayRuns(todo, protocol, threads, memory, q, Bars(progress, todo), progress)
         locks: list[RunLock] = []
-        failed: dict[str, str] = {}
-        bars = Bars(progress, todo)
         try:
             for job in todo:
                 # The driver holds the lock: the results live here, whichever node trains.
                 locks.append(RunLock(job.run_dir))
                 locks[-1].acquire()
-
-            def submit(job: Job) -> Any:
-                # The run's files as the driver holds them now: its last checkpoint received.
-                declared = task.options(memory=memory[job.key]) if memory is not None else task
-                return declared.remote(
-                    job, protocol, threads, _read_files(job.run_dir, _FINAL_ORDER), q
-                )
-
-            refs = {submit(job): job for job in todo}
-
-            by_key = {job.key: job for job in todo}
-
-            # The files a run sent after each test, oldest first, written once they have arrived:
-            # never waited for, so that files lost with a dead node hold nothing up.
-            pending: dict[str, list[Any]] = {}
-
-            def drain() -> None:
-                while True:
-                    try:
-                        kind, key, payload = q.get_nowait()
-                    except Empty:
-                        return
-                    except ray.exceptions.RayError as e:
-                        raise DqnRobotError(
-                            f"the Ray cluster lost the driver's own node "
-                            f"({type(e).__name__}); run the same command again to resume every "
-                            f"run from the last checkpoint received"
-                        ) from None
-                    if kind == "files":
-                        pending.setdefault(key, []).append(payload)
-                    else:
-                        bars.update(key, payload)
-
-            def write_arrived() -> None:
-                for key, fifo in pending.items():
-                    while fifo:
-                        arrived, _ = ray.wait(fifo[:1], timeout=0)
-                        if not arrived:
-                            break
-                        try:
-                            files = ray.get(fifo.pop(0), timeout=60)
-                        except Exception:  # its task ended and took the object along:
-                            continue  # its final result brings the same files
-                        _write_files(by_key[key].run_dir, files, _SYNC_ORDER)
-
-            # A task is lost when Ray fails its ref: at once where its node's processes died (their
-            # connections close), but for a node gone with its connections left open (cut off, or
-            # powered down) only when gRPC's keepalive to the task's worker gives up: measured 356 s
-            # for a worker frozen past its raylet's death, the GCS having declared the node dead
-            # within 60 s. Bounded, so the run is then sent out again like any other.
-            while refs:
-                ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
-                drain()
-                write_arrived()
-                for ref in ready:
-                    job = refs.pop(ref)
-                    # Its result brings the run's latest files; what it sent before is done with
-                    # (and owned by a process that may be gone).
-                    pending.pop(job.key, None)
-                    try:
-                        result = ray.get(ref)
-                    except Exception as e:  # a crashed task or a lost node
-                        why, lost = _ray_failure(e)
-                        n = tries.get(job.key, 0)
-                        if lost and n < RAY_RETRIES:
-                            tries[job.key] = n + 1
-                            say(
-                                f"{job.key}: {why}; sent out again from the last checkpoint "
-                                f"received (retry {n + 1} of {RAY_RETRIES})"
-                            )
-                            refs[submit(job)] = job
-                            continue
-                        result = {"error": why}
-                    if "error" in result:
-                        failed[job.key] = result["error"]
-                        say(f"{job.key} failed: {result['error']}")
-                        continue
-                    _write_files(job.run_dir, result["files"], _FINAL_ORDER)
-                    if not progress:
-                        say(f"{job.key}: done")
+            return runs.until_done()
         finally:
-            bars.stop()
+            runs.bars.stop()
             for lock in locks:
                 lock.release()
-        return failed
     finally:
         if started_here:
             ray.shutdown()
+
+
+class _RayRuns:
+    """The driver's side of the runs out on the cluster: the tasks in flight, the files each run
+    sent after its tests, the retries and the failures (:func:`run` makes it).
+
+    Args:
+        todo: the runs to train.
+        protocol: the protocol overlay's name, or None.
+        threads: torch threads per task (its ``num_cpus``).
+        memory: each run's estimated peak in bytes, by its key, or None: declare nothing.
+        q: the queue the tasks report on (progress and their files after each test).
+        bars: the progress bars.
+        progress: whether bars are drawn (else a line says when a run is done).
+    """
+
+    def __init__(
+        self,
+        todo: list[Job],
+        protocol: str | None,
+        threads: int,
+        memory: dict[str, int] | None,
+        q: Any,
+        bars: Bars,
+        progress: bool,
+    ) -> None:
+        import ray
+
+        self.protocol, self.threads, self.memory, self.q = protocol, threads, memory, q
+        self.bars, self.progress = bars, progress
+        self.task = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)
+        self.by_key = {job.key: job for job in todo}
+        self.todo = todo
+        self.refs: dict[Any, Job] = {}
+        self.tries: dict[str, int] = {}
+        self.failed: dict[str, str] = {}
+        # The files a run sent after each test, oldest first, written once they have arrived:
+        # never waited for, so that files lost with a dead node hold nothing up.
+        self.pending: dict[str, list[Any]] = {}
+
+    def submit(self, job: Job) -> None:
+        """Send a run out, with its files as the driver holds them now (its last checkpoint
+        received)."""
+        task = self.task
+        declared = task.options(memory=self.memory[job.key]) if self.memory is not None else task
+        ref = declared.remote(
+            job, self.protocol, self.threads, _read_files(job.run_dir, _FINAL_ORDER), self.q
+        )
+        self.refs[ref] = job
+
+    def until_done(self) -> dict[str, str]:
+        """Send every run out and collect them all; {run key: why} of those that failed."""
+        import ray
+
+        for job in self.todo:
+            self.submit(job)
+        # A task is lost when Ray fails its ref: at once where its node's processes died (their
+        # connections close), but for a node gone with its connections left open (cut off, or
+        # powered down) only when gRPC's keepalive to the task's worker gives up: measured 356 s
+        # for a worker frozen past its raylet's death, the GCS having declared the node dead
+        # within 60 s. Bounded, so the run is then sent out again like any other.
+        while self.refs:
+            ready, _ = ray.wait(list(self.refs), num_returns=1, timeout=0.5)
+            self.drain()
+            self.write_arrived()
+            for ref in ready:
+                self.collect(ref)
+        return self.failed
+
+    def drain(self) -> None:
+        """Take every report off the queue: progress to the bars, files to :attr:`pending`."""
+        import ray.exceptions
+        from ray.util.queue import Empty
+
+        while True:
+            try:
+                kind, key, payload = self.q.get_nowait()
+            except Empty:
+                return
+            except ray.exceptions.RayError as e:
+                raise DqnRobotError(
+                    f"the Ray cluster lost the driver's own node ({type(e).__name__}); run the "
+                    f"same command again to resume every run from the last checkpoint received"
+                ) from None
+            if kind == "files":
+                self.pending.setdefault(key, []).append(payload)
+            else:
+                self.bars.update(key, payload)
+
+    def write_arrived(self) -> None:
+        """Write each run's sent files that have arrived, oldest first, without waiting."""
+        import ray
+
+        for key, fifo in self.pending.items():
+            while fifo:
+                arrived, _ = ray.wait(fifo[:1], timeout=0)
+                if not arrived:
+                    break
+                try:
+                    files = ray.get(fifo.pop(0), timeout=60)
+                except Exception:  # its task ended and took the object along:
+                    continue  # its final result brings the same files
+                _write_files(self.by_key[key].run_dir, files, _SYNC_ORDER)
+
+    def collect(self, ref: Any) -> None:
+        """A finished task: its run's final files written, or sent out again (its process or
+        node lost, up to :data:`RAY_RETRIES` times), or its failure recorded."""
+        import ray
+
+        job = self.refs.pop(ref)
+        # Its result brings the run's latest files; what it sent before is done with (and owned
+        # by a process that may be gone).
+        self.pending.pop(job.key, None)
+        try:
+            result = ray.get(ref)
+        except Exception as e:  # a crashed task or a lost node
+            why, lost = _ray_failure(e)
+            n = self.tries.get(job.key, 0)
+            if lost and n < RAY_RETRIES:
+                self.tries[job.key] = n + 1
+                say(
+                    f"{job.key}: {why}; sent out again from the last checkpoint received "
+                    f"(retry {n + 1} of {RAY_RETRIES})"
+                )
+                self.submit(job)
+                return
+            result = {"error": why}
+        if "error" in result:
+            self.failed[job.key] = result["error"]
+            say(f"{job.key} failed: {result['error']}")
+            return
+        _write_files(job.run_dir, result["files"], _FINAL_ORDER)
+        if not self.progress:
+            say(f"{job.key}: done")
