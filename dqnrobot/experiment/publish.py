@@ -116,7 +116,7 @@ def publish_run(rdir: Path) -> list[Path]:
         layout.DONE,
     )
     files = [rdir / n for n in names]
-    logs = COMPRESSED_LOGS
+    logs: tuple[str, ...] = COMPRESSED_LOGS
     if _in_study(rdir) and rdir.parent.name not in STUDY_TRAJECTORY_METHODS:
         logs = tuple(n for n in logs if n != layout.TRAJECTORIES_CSV)
     files += [layout.compressed(rdir / n) for n in logs]
