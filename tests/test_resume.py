@@ -33,7 +33,7 @@ from dqnrobot.experiment.files import (
     atomic_write_text,
     truncate_to,
 )
-from dqnrobot.experiment.machines import machines_of
+from dqnrobot.experiment.machines import machines_of, trained_on
 from dqnrobot.experiment.saved_state import load_checkpoint, save_checkpoint
 
 # 4 tests: the first checkpoint comes at step 250, then 150 more steps to kill in.
@@ -75,6 +75,10 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_results(
     assert [m["step"] for m in machines_of(rdir)] == ["0", str(ckpt["step"])]
     assert machines_of(rdir)[1] == {**first, "step": str(ckpt["step"])}
     assert [m["step"] for m in machines_of(uninterrupted)] == ["0"]
+    # a report counts it under neither CPU; a folder without the file is "not recorded"
+    assert trained_on([uninterrupted, rdir, tmp_path]) == (
+        f"{cpu_identity()} x 1; several CPUs x 1; not recorded x 1"
+    )
     for name in ("evals.csv", "train.csv", "trajectories.csv"):
         assert csv_rows(rdir / name) == csv_rows(uninterrupted / name), name
     # the probe's rows too, but for its wall times

@@ -10,6 +10,7 @@ from helpers import files_digest, run_study, study_in_process
 from protocols import STUDY_SET
 from typer.testing import CliRunner
 
+from dqnrobot.agent.engine.cpuinfo import cpu_identity
 from dqnrobot.cli import app
 from dqnrobot.experiment.study import load_study
 
@@ -89,6 +90,8 @@ def test_report_study_writes_claims_by_cell_and_the_figures(study_run) -> None:
     assert "(1 vs 1)" in c2.split("|")[2]  # tested where (b) and (c) both ran, one seed each
     assert c2.split("|")[3].strip() == "—"  # not where (c) did not run
     assert "| `gamma-0.5` | method-b | probe | 1 |" in text
+    # each cell's finished runs, counted by the CPU that trained them (this one)
+    assert f"| method-b, method-c | 2/2 | {cpu_identity()} x 2 |" in text
     assert (out / "figures" / "study_claims.png").stat().st_size > 5000
     assert (out / "figures" / "study_rewards.png").stat().st_size > 5000
     # the same files give the same text (the figures are redrawn, the text byte for byte)

@@ -55,6 +55,7 @@ from dqnrobot.analysis.results import (  # noqa: E402
 )
 from dqnrobot.config import CAMERA_PRESETS  # noqa: E402
 from dqnrobot.errors import DqnRobotError  # noqa: E402
+from dqnrobot.experiment.machines import trained_on  # noqa: E402
 from dqnrobot.experiment.study import Cell, Study  # noqa: E402
 from dqnrobot.layout import Run, find_runs  # noqa: E402
 
@@ -276,18 +277,27 @@ def _cells_section(study: Study, study_out: Path) -> list[str]:
     lines = [
         "## Cells",
         "",
-        "| cell | " + " | ".join(factors) + " | methods | runs finished |",
-        "|---|" + "---|" * len(factors) + "---|---|",
+        "| cell | " + " | ".join(factors) + " | methods | runs finished | trained on |",
+        "|---|" + "---|" * len(factors) + "---|---|---|",
     ]
     for cell in study.cells:
         runs = find_runs(study_out / cell.name) if (study_out / cell.name).is_dir() else []
+        finished = [r.path for r in runs if r.done]
         lines.append(
             f"| `{cell.name}` | "
             + " | ".join(cell.levels[f] for f in factors)
-            + f" | {', '.join(cell.methods)} | {sum(r.done for r in runs)}/"
-            f"{len(cell.methods) * len(study.seeds)} |"
+            + f" | {', '.join(cell.methods)} | {len(finished)}/"
+            f"{len(cell.methods) * len(study.seeds)} | {trained_on(finished)} |"
         )
-    lines += ["", "Levels:", ""]
+    lines += [
+        "",
+        "Trained on: the CPUs of the finished runs' machines.csv. On one engine the sums still "
+        "follow the CPU's kernels, so a seed trained on another CPU is another run of the same "
+        "config, not the same run (docs/reliability.md).",
+        "",
+        "Levels:",
+        "",
+    ]
     for f, levels in study.factors.items():
         for lv, keys in levels.items():
             shown = ", ".join(f"`{k} = {v!r}`" for k, v in keys.items()) or "the defaults"

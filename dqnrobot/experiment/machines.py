@@ -87,3 +87,24 @@ def record_machine(run_dir: Path, step: int, engine: dict[str, Any]) -> str | No
         f"engine's sums follow the machine, so from here the run is not the one an uninterrupted "
         f"run on either gives ({layout.MACHINES_CSV} records where each part ran)"
     )
+
+
+def trained_on(run_dirs: list[Path]) -> str:
+    """Which CPUs trained these runs, for a report: each CPU with its count of runs, a run resumed
+    on another CPU counted as "several CPUs", a run made before machines.csv as "not recorded".
+
+    Args:
+        run_dirs: the run folders (finished ones, for a report).
+
+    Returns:
+        "-" for no runs, else e.g. ``"AMD EPYC (family 26 model 2) x 8; not recorded x 1"``, the
+        CPUs by name, then the two kinds of run whose CPU is not one name.
+    """
+    counts: dict[str, int] = {}
+    for run_dir in run_dirs:
+        cpus = {row.get("cpu", "?") for row in machines_of(run_dir)}
+        key = "not recorded" if not cpus else cpus.pop() if len(cpus) == 1 else "several CPUs"
+        counts[key] = counts.get(key, 0) + 1
+    unnamed = ["several CPUs", "not recorded"]
+    order = sorted(set(counts) - set(unnamed)) + [k for k in unnamed if k in counts]
+    return "; ".join(f"{k} x {counts[k]}" for k in order) or "-"
