@@ -176,3 +176,20 @@ def test_the_agreement_table_counts_each_claims_verdicts_over_the_cells_that_tes
     assert rows["| C2"] == "| C2 | 3 | not supported 3 | yes |"
     assert rows["| C3"] == "| C3 | 1 | supported 1 | — |"
     assert rows["| C4"] == "| C4 | 0 | — | — |"
+
+
+def test_a_claim_whose_files_are_missing_is_not_tested_in_that_cell(tmp_path: Path) -> None:
+    from synthetic import build_good
+
+    from dqnrobot.analysis.study_report import _cell_claims
+    from dqnrobot.experiment.study import Cell
+
+    cell = Cell("world-ours", {"world": "ours"}, [], [f"method-{m}" for m in "abcd"])
+    build_good(tmp_path / cell.name, seeds=3)
+    claims = _cell_claims(tmp_path, cell)
+    assert claims["C6"] is not None and claims["C6"].seeds == "3"
+    # before `dqnrobot evaluate`: no seed measured, so "—", not an "inconclusive" to count
+    (tmp_path / cell.name / "method-d" / "eval-concave.csv").unlink()
+    claims = _cell_claims(tmp_path, cell)
+    assert claims["C6"] is None
+    assert claims["C1"] is not None and claims["C1"].seeds == "3 vs 3"

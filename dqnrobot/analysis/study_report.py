@@ -71,14 +71,19 @@ CLAIM_KEYS = ("C1", "C2", "C3", "C4", "C5", "C6", "C7")
 
 
 def _cell_claims(study_out: Path, cell: Cell) -> dict[str, Claim | None]:
-    """Each claim in one cell, or None where the cell lacks a method the claim compares."""
+    """Each claim in one cell, or None where the cell lacks a method the claim compares or the
+    files it reads (C6 before ``dqnrobot evaluate``: no seed measured is no test, not a verdict
+    of "inconclusive" that "One verdict in every cell?" would count)."""
     cell_dir = study_out / cell.name
     runs = find_runs(cell_dir, finished=True) if cell_dir.is_dir() else []
     if not runs:
         return dict.fromkeys(CLAIM_KEYS)
     present = {r.method for r in runs}
     claims = {c.key: c for c in evaluate_claims(cell_dir, finished=True)}
-    return {k: claims[k] if set(methods_needed(k)) <= present else None for k in CLAIM_KEYS}
+    return {
+        k: claims[k] if set(methods_needed(k)) <= present and claims[k].seeds != "0" else None
+        for k in CLAIM_KEYS
+    }
 
 
 def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, str]]:
@@ -330,7 +335,13 @@ def _claims_section(study: Study, all_claims: dict[str, dict[str, Claim | None]]
                 f"**{c.verdict}** {fmt(c.estimate, digits)} {fmt_ci(c.ci, digits)} ({c.seeds})"
             )
         lines.append(f"| {key} | " + " | ".join(row) + " |")
-    return [*lines, "", "—: the cell has no finished runs of every method the claim compares.", ""]
+    return [
+        *lines,
+        "",
+        "—: the cell has no finished runs of every method the claim compares, or not the "
+        "files the claim reads (C6: `dqnrobot evaluate method-d --track concave` in the cell).",
+        "",
+    ]
 
 
 def verdicts_across_cells(
