@@ -516,6 +516,51 @@ def test_a_differing_kernel_is_named_only_when_a_caller_asks_for_it(monkeypatch)
     ]
 
 
+def test_a_later_process_reuses_the_saved_outcomes_only_under_the_same_key(
+    monkeypatch, tmp_path
+) -> None:
+    import shutil
+
+    from dqnrobot.agent.engine import check_cache
+
+    binary = tmp_path / "kernels.so"  # a copy: the machine's own saved outcomes stay untouched
+    shutil.copyfile(kernels.binary(), binary)
+    monkeypatch.setattr(kernels, "binary", lambda: binary)
+    monkeypatch.setattr(checks, "_results", None)
+    first = checks.check_results()  # nothing saved yet: the checks run, and are kept
+    saved = list(tmp_path.glob("checks-*.json"))
+    assert len(saved) == 1 and first["pool_relu"] == "ok"
+    # a saved verdict is what a later process reads instead of running the checks
+    saved[0].write_text(saved[0].read_text().replace('"pool_relu": "ok"', '"pool_relu": "seen"'))
+    monkeypatch.setattr(checks, "_results", None)
+    monkeypatch.setattr(checks, "run_checks", lambda warn=True: pytest.fail("ran again"))
+    assert checks.check_results()["pool_relu"] == "seen"
+    # another environment, thread count or binary is another key: the checks run again
+    ran = []
+    monkeypatch.setattr(checks, "run_checks", lambda warn=True: ran.append(1) or dict(first))
+    for change in (
+        lambda: monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2"),
+        lambda: torch.set_num_threads(torch.get_num_threads() + 1),
+        lambda: binary.write_bytes(binary.read_bytes() + b"\0"),
+    ):
+        before = check_cache.cache_key(binary)
+        try:
+            change()
+            assert check_cache.cache_key(binary) != before
+            monkeypatch.setattr(checks, "_results", None)
+            assert checks.check_results()["pool_relu"] == "ok"
+        finally:
+            torch.set_num_threads(1)
+    assert len(ran) == 3
+    # switched off: nothing read, nothing written
+    monkeypatch.setenv("DQNROBOT_CHECK_CACHE", "0")
+    assert check_cache.load(binary, set(CHECKS)) is None
+    for p in tmp_path.glob("checks-*.json"):
+        p.unlink()
+    check_cache.save(binary, first)
+    assert not list(tmp_path.glob("checks-*.json"))
+
+
 def test_the_build_name_carries_the_torch_version_and_its_place(monkeypatch) -> None:
     import re
 

@@ -1,15 +1,17 @@
-"""A soak: 8 tiny runs on the process pool, the runner killed with SIGKILL 20 times at random
+"""A soak: 8 tiny runs on the process pool, the runner killed with SIGKILL 12 times at random
 moments, then a final rerun: every run's files equal those of an uninterrupted run, and no run
 that had finished was trained again.
 
 The moments follow this machine's pace, as the uninterrupted reference run shows it (its start-up
 to the first result file written, and the time between two checkpoints of a run), so that the
-kills land alike on a fast and on a slow CPU: 5 kills come at a random time while the runner and
-its workers start up; 10 at a random time, up to two checkpoint intervals, after this attempt's
+kills land alike on a fast and on a slow CPU: 3 kills come at a random time while the runner and
+its workers start up; 6 at a random time, up to two checkpoint intervals, after this attempt's
 training first changed a result file (a CSV row, a checkpoint, DONE), so that they land anywhere
-in the training, its writes included; 5 at a random time, up to one interval, after this attempt
+in the training, its writes included; 3 at a random time, up to one interval, after this attempt
 wrote a checkpoint, so that the soak advances between kills and the next attempt resumes whatever
-the CPU's speed. ~1.5-2 min on 2 cores."""
+the CPU's speed. ~1.5-2 min on 2 cores. (20 kills until 2026-12-25, 5/10/5: 186 s on the 2-core
+Zen 3 EPYC, where the suite had grown past 10 minutes; every attempt's cost is mostly the start-up
+of the runner and its workers, so fewer kills of each kind keep what the soak tests.)"""
 
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ METHODS = ["method-a", "method-b", "method-c", "method-d"]
 SEEDS = 2  # 4 methods x 2 seeds = 8 runs
 SETS = as_sets(SIX_TESTS_NO_PROBE)
 #: The kinds of moment, shuffled (see the module's docstring): their counts do not depend on luck.
-MOMENTS = ["start-up"] * 5 + ["training"] * 10 + ["checkpoint"] * 5
+MOMENTS = ["start-up"] * 3 + ["training"] * 6 + ["checkpoint"] * 3
 KILLS = len(MOMENTS)
 #: Seconds without a result file written that mean the reference run is stuck.
 STALL = 300
@@ -148,7 +150,7 @@ def _wait_for_a_moment(proc: subprocess.Popen, out: Path, kind: str, u: float, p
 
 
 @pytest.mark.slow
-def test_a_soak_of_20_random_kills_ends_with_every_run_as_if_uninterrupted(
+def test_a_soak_of_12_random_kills_ends_with_every_run_as_if_uninterrupted(
     tmp_path: Path,
 ) -> None:
     whole = tmp_path / "whole"

@@ -9,7 +9,9 @@ sums of particular oneDNN kernels (docs/choices/speed.md), which another torch m
 (``dqnrobot bench orders`` finds those orders again: engine/orders/). A kernel that differs in
 any bit is not used and its caller takes the operators; one warning line names it the first time
 a caller asks for it (so an fp32 run does not warn about a bf16 kernel it would never call).
-``dqnrobot bench verify`` runs the checks and prints one line per kernel.
+The outcomes are kept beside the built kernels for the next process on the same machine
+(engine/check_cache.py). ``dqnrobot bench verify`` runs the checks afresh and prints one line per
+kernel.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from dqnrobot.agent.engine import kernels, switches
+from dqnrobot.agent.engine import check_cache, kernels, switches
 from dqnrobot.agent.engine.cpuinfo import cpu_features
 from dqnrobot.agent.engine.rmsprop import FlatRMSprop
 
@@ -55,10 +57,16 @@ def ok(*names: str) -> bool:
 
 
 def check_results() -> dict[str, str]:
-    """Each check's outcome, run once per process: ``"ok"``, or why its kernels are not used."""
+    """Each check's outcome, run once per process: ``"ok"``, or why its kernels are not used.
+    Outcomes saved by an earlier process under the same key are reused (engine/check_cache.py:
+    the same binary, checks, CPU, torch, threads and environment)."""
     global _results
     if _results is None:
-        _results = run_checks(warn=False)
+        binary = kernels.binary()
+        _results = check_cache.load(binary, set(CHECKS))
+        if _results is None:
+            _results = run_checks(warn=False)
+            check_cache.save(binary, _results)
     return _results
 
 

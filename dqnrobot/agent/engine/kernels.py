@@ -142,6 +142,12 @@ def module() -> Any:
     return _load()
 
 
+def binary() -> Path | None:
+    """The file of the loaded extension (the built ``.so``), or None where none is loaded."""
+    path = getattr(_load(), "__file__", None)
+    return Path(path) if path else None
+
+
 # ---------------------------------------------------------------------------- build lock
 class _FlockBaton:
     """torch's ``FileBaton`` (the lock around a C++ extension's build) on ``flock``: torch's own

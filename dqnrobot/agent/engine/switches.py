@@ -7,6 +7,8 @@ around a machine; none changes a number:
                          CPU without AMX-BF16 (``checks.AMX_ENABLED``, ``cpuinfo.cpu_features``)
     DQNROBOT_BY_HAND=0   the bf16 engine's update by autograd instead of by hand
                          (``cpu.BY_HAND``)
+    DQNROBOT_CHECK_CACHE=0  run the kernels' self-checks in every process instead of reusing
+                         the outcomes an earlier one saved (``check_cache``)
 
 The names two of them had before (``RENAMED``) are still read until the next release, with one
 warning line; the new name wins where both are set.
