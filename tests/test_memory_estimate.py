@@ -76,7 +76,11 @@ def _peak_rss(tmp_path: Path, keys: dict[str, object]) -> int:
     """Train method-d seed 0 with ``keys`` in a fresh interpreter; its peak RSS in bytes."""
     sets = [a for s in _sets(keys) for a in ("--set", s)]
     args = ["run", "method-d", "--seed", "0", "--out", str(tmp_path / "out"), "--no-progress"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # The kernels' self-checks run, as in the first process on a machine: their probe batches
+    # and float64 sums are part of that peak, which the estimate covers. (A later process reuses
+    # their outcomes, engine/check_cache.py, and peaks lower: 437 MB for the run below, against
+    # 593 MB estimated, on the 2-core Zen 3 EPYC.)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "DQNROBOT_CHECK_CACHE": "0"}
     p = subprocess.run(
         [sys.executable, "-c", _MEASURE, *args, *sets],
         capture_output=True,
