@@ -554,10 +554,10 @@ def test_a_later_process_reuses_the_saved_outcomes_only_under_the_same_key(
     assert len(ran) == 3
     # switched off: nothing read, nothing written
     monkeypatch.setenv("DQNROBOT_CHECK_CACHE", "0")
-    assert check_cache.load(binary, set(CHECKS)) is None
+    assert check_cache.saved_path(binary) is None
     for p in tmp_path.glob("checks-*.json"):
         p.unlink()
-    check_cache.save(binary, first)
+    check_cache.save(check_cache.saved_path(binary), first)
     assert not list(tmp_path.glob("checks-*.json"))
 
 

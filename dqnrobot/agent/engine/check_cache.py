@@ -21,25 +21,11 @@ from pathlib import Path
 
 import torch
 
-from dqnrobot.agent.engine import switches
+from dqnrobot.agent.engine import cpuinfo, switches
 
 #: Environment variables whose prefix may change an operator's kernel or its order of sums.
 _ENV_PREFIXES = ("ONEDNN_", "DNNL_", "ATEN_", "OMP_", "MKL_", "KMP_", "DQNROBOT_")
 _CODE = [Path(__file__).with_name(n) for n in ("checks.py", "rmsprop.py", "kernels.py")]
-
-
-def _cpu_identity() -> str:
-    """The first processor's vendor, family, model and flags (/proc/cpuinfo), or '' elsewhere."""
-    keep = ("vendor_id", "cpu family", "model", "model name", "flags", "CPU implementer",
-            "CPU part", "Features")  # fmt: skip
-    lines: list[str] = []
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if not line.strip():
-                break  # the first processor's block ends here
-            if line.split(":", 1)[0].strip() in keep:
-                lines.append(line)
-    return "\n".join(lines)
 
 
 def cache_key(binary: Path) -> str:
@@ -48,34 +34,38 @@ def cache_key(binary: Path) -> str:
     parts = [
         f"{binary.resolve()} {st.st_size} {st.st_mtime_ns}",
         *(hashlib.sha1(p.read_bytes()).hexdigest() for p in _CODE),
-        _cpu_identity(),
+        cpuinfo.cpu_identity(),
+        " ".join(sorted(cpuinfo.cpu_flags())),
         f"torch {torch.__version__} threads {torch.get_num_threads()}",
         *sorted(f"{k}={v}" for k, v in os.environ.items() if k.startswith(_ENV_PREFIXES)),
     ]
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 
-def _path(binary: Path, key: str) -> Path:
-    return binary.with_name(f"checks-{key}.json")
-
-
-def load(binary: Path | None, names: set[str]) -> dict[str, str] | None:
-    """The outcomes saved for ``binary`` under today's key, if they cover exactly ``names``."""
+def saved_path(binary: Path | None) -> Path | None:
+    """Where the outcomes for ``binary`` under today's key live; None where the cache is off or
+    no binary is loaded."""
     if binary is None or not switches.on("DQNROBOT_CHECK_CACHE") or not binary.is_file():
         return None
+    return binary.with_name(f"checks-{cache_key(binary)}.json")
+
+
+def load(path: Path | None, names: set[str]) -> dict[str, str] | None:
+    """The outcomes saved at ``path`` (:func:`saved_path`), if they cover exactly ``names``."""
+    if path is None:
+        return None
     try:
-        results = json.loads(_path(binary, cache_key(binary)).read_text())
+        results = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
     ok = isinstance(results, dict) and set(results) == names
     return {str(k): str(v) for k, v in results.items()} if ok else None
 
 
-def save(binary: Path | None, results: dict[str, str]) -> None:
-    """Keep ``results`` for ``binary`` (atomically; a folder that cannot be written is skipped)."""
-    if binary is None or not switches.on("DQNROBOT_CHECK_CACHE") or not binary.is_file():
+def save(path: Path | None, results: dict[str, str]) -> None:
+    """Keep ``results`` at ``path`` (atomically; a folder that cannot be written is skipped)."""
+    if path is None:
         return
-    path = _path(binary, cache_key(binary))
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with contextlib.suppress(OSError):
         tmp.write_text(json.dumps(results, indent=1, sort_keys=True))

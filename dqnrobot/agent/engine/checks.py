@@ -62,11 +62,11 @@ def check_results() -> dict[str, str]:
     the same binary, checks, CPU, torch, threads and environment)."""
     global _results
     if _results is None:
-        binary = kernels.binary()
-        _results = check_cache.load(binary, set(CHECKS))
+        saved = check_cache.saved_path(kernels.binary())
+        _results = check_cache.load(saved, set(CHECKS))
         if _results is None:
             _results = run_checks(warn=False)
-            check_cache.save(binary, _results)
+            check_cache.save(saved, _results)
     return _results
 
 
