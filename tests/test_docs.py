@@ -790,3 +790,43 @@ def test_readme_counts_the_world_studys_finished_runs_as_committed() -> None:
     match = re.search(r"(\d+) of its (\d+) runs are finished and published", text)
     assert match, "the README says how many of the world study's runs are finished"
     assert (int(match[1]), int(match[2])) == (done, planned)
+
+
+#: How the README's per-world answer names each level of the world study's factor.
+WORLD_PHRASES = {
+    "world-ours": "in ours",
+    "world-era": "with the era's wheels",
+    "world-pybullet": "in the 3D world",
+}
+
+
+def _world_answer_line(key: str, by_cell: dict[str, str]) -> str:
+    """One claim's line of the README's answer to "Is it our world?"."""
+    parts = [
+        f"{by_cell.get(cell, 'not tested')} {phrase}" for cell, phrase in WORLD_PHRASES.items()
+    ]
+    verdicts = list(by_cell.values())
+    same = "yes" if len(verdicts) == len(WORLD_PHRASES) and len(set(verdicts)) == 1 else "no"
+    return f"- {key}: {', '.join(parts)}; the same in every world: {same}."
+
+
+def test_readme_answers_is_it_our_world_per_claim_only_once_the_study_is_finished() -> None:
+    """Issue 35: once every planned run of the world study is finished and published, the README's
+    answer has one line per claim with its verdict in each world, as STUDY.md's tables compute
+    them from the published files; before that it says the question is not answered yet and
+    gives no verdict per world."""
+    from dqnrobot.analysis.study_report import study_verdicts
+    from dqnrobot.experiment.study import load_study
+
+    study = load_study("world")
+    assert {c.name for c in study.cells} == set(WORLD_PHRASES)
+    planned = sum(len(c.methods) for c in study.cells) * len(study.seeds)
+    done = len(list((STUDIES / "world").glob("*/*/seed-*/DONE")))
+    text = README.read_text()
+    section = text.split("**Is it our world?", 1)[1].split("\n## ", 1)[0]
+    if done < planned:
+        assert section.startswith(" Not answered yet.**")
+        assert not re.search(r"^- C\d: ", section, re.MULTILINE)
+        return
+    for key, by_cell in study_verdicts(study, STUDIES / "world").items():
+        assert _world_answer_line(key, by_cell) in section, key

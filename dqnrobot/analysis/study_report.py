@@ -359,6 +359,12 @@ def verdicts_across_cells(
     }
 
 
+def study_verdicts(study: Study, study_out: Path) -> dict[str, dict[str, str]]:
+    """Per claim, the verdict in each cell that tested it, from the cells' finished runs: what
+    STUDY.md's "One verdict in every cell?" counts (the README's per-world answer quotes it)."""
+    return verdicts_across_cells(study, {c.name: _cell_claims(study_out, c) for c in study.cells})
+
+
 def _agreement_section(study: Study, all_claims: dict[str, dict[str, Claim | None]]) -> list[str]:
     """Does each claim's verdict hold in every cell? (Issue 35: "does its verdict hold in every
     world?") One row per claim: the verdicts counted over the cells that tested it."""
