@@ -373,7 +373,7 @@ class RobotEnv(gym.Env):
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`get_state` returned (rebuilds the physics space).
+        """Restore what :meth:`get_state` returned (refills the physics space: contact caches go).
 
         Args:
             state: a dict from :meth:`get_state`.

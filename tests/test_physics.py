@@ -100,6 +100,35 @@ def test_rebuilt_space_is_deterministic() -> None:
     assert runs[0] == runs[1]
 
 
+@pytest.mark.parametrize("slip, contact", [(0.0, "slide"), (0.1, "stop")])
+def test_a_reset_leaves_no_history_in_the_space(slip: float, contact: str) -> None:
+    """A reset refills the one space: after dozens of episodes and restores, the same actions
+    from the same pose move the robot bit for bit as in a Physics made for that episode, double
+    contacts included (the case where Chipmunk's remembered pairing order decides the result)."""
+    t = load_track("figure8")
+    used = Physics(t.walls, wheel_slip=slip, wall_contact=contact)
+    rng = np.random.default_rng(4)
+    doubles = 0
+    for episode in range(60):
+        pose = t.train_starts[int(rng.integers(len(t.train_starts)))]
+        fresh = Physics(t.walls, wheel_slip=slip, wall_contact=contact)
+        fresh.reset(*pose)
+        used.reset(*pose)
+        slip_used, slip_fresh = np.random.default_rng(episode), np.random.default_rng(episode)
+        for k in range(40):
+            a = int(rng.integers(4))
+            assert used.step(a, rng=slip_used) == fresh.step(a, rng=slip_fresh)
+            assert used.state() == fresh.state(), (episode, k)
+            assert used.contact_normals == fresh.contact_normals
+            doubles += len(used.contact_normals) >= 2
+            if k == 20:  # a restore (in both: it drops contact caches, as a resume does)
+                state, normals = used.state(), used.contact_normals
+                for p in (used, fresh):
+                    p.set_state(state)
+                    p.contact_normals = normals
+    assert doubles >= 10  # the sequence pressed the robot into two walls at once, often
+
+
 def test_sensors_on_a_straight() -> None:
     t = load_track("concave")
     p = Physics(t.walls)

@@ -133,14 +133,39 @@ class Physics:
         self._slip_substeps = math.ceil(self.spec.action_duration / SLIP_PERIOD - 1e-9)
         self._touching = False
         self._normals: list[tuple[float, float]] = []
-        self.space: pymunk.Space
+        self.space = self._walled_space()
         self.body: pymunk.Body
-        self.reset(0.0, 0.0, 0.0)
+        self._disc: pymunk.Circle
+        self._add_robot(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def _walled_space(self) -> pymunk.Space:
+        """The space, and the course's wall shapes, made once (a reset refills the space)."""
+        space = pymunk.Space()
+        # pymunk's defaults are in pixels: 0.1 would allow 10 cm of overlap in our metres.
+        space.collision_slop = 1e-4
+        static = space.static_body
+        # Walls keep pymunk's default shape settings (friction 0, every filter category, no
+        # collision type): making the ~150 shapes was half of a reset's cost, so they are kept.
+        Segment = pymunk.Segment
+        self._wall_shapes = [
+            Segment(static, (x1, y1), (x2, y2), 0.0) for x1, y1, x2, y2 in self._wall_list
+        ]
+        # the robot's only possible partner is a wall, so a wildcard handler sees every contact
+        space.on_collision(ROBOT_TYPE, None, pre_solve=self._on_contact)
+        return space
 
     def reset(
         self, x: float, y: float, heading: float, vx: float = 0.0, vy: float = 0.0, w: float = 0.0
     ) -> None:
-        """Rebuild the space with the robot at a pose (and, for a restore, with velocities).
+        """Refill the space: a new robot at a pose (and, for a restore, with velocities), then the
+        walls, as if the space were built afresh.
+
+        Everything leaves the space first, the walls included, and comes back in the order a
+        new space gets it: the robot, then the walls. Chipmunk remembers the robot's candidate
+        walls in the order the walls entered the space while the robot was in it, and resolves
+        two contacts at once in that order; leaving the walls in and replacing only the robot
+        gave other trajectories at double contacts (5 mm apart within 25 actions). Removing
+        the robot also drops its cached contacts and their accumulated impulses.
 
         Args:
             x: centre x (m).
@@ -150,14 +175,12 @@ class Physics:
             vy: velocity y (m/s).
             w: angular velocity (rad/s).
         """
-        space = pymunk.Space()
-        # pymunk's defaults are in pixels: 0.1 would allow 10 cm of overlap in our metres.
-        space.collision_slop = 1e-4
-        static = space.static_body
-        # Walls keep pymunk's default shape settings (friction 0, every filter category, no
-        # collision type): each attribute set costs ~1 us in Python and a reset builds ~250.
-        Segment = pymunk.Segment
-        shapes = [Segment(static, (x1, y1), (x2, y2), 0.0) for x1, y1, x2, y2 in self._wall_list]
+        self.space.remove(self.body, self._disc, *self._wall_shapes)
+        self._add_robot(x, y, heading, vx, vy, w)
+
+    def _add_robot(
+        self, x: float, y: float, heading: float, vx: float, vy: float, w: float
+    ) -> None:
         r = self.spec.radius
         mass = 1.0
         body = pymunk.Body(mass, pymunk.moment_for_circle(mass, 0.0, r))
@@ -171,10 +194,8 @@ class Physics:
         disc.friction = 0.0
         disc.elasticity = 0.0
         disc.filter = pymunk.ShapeFilter(categories=ROBOT_CATEGORY)
-        space.add(body, disc, *shapes)
-        # the robot's only possible partner is a wall, so a wildcard handler sees every contact
-        space.on_collision(ROBOT_TYPE, None, pre_solve=self._on_contact)
-        self.space, self.body = space, body
+        self.space.add(body, disc, *self._wall_shapes)
+        self.body, self._disc = body, disc
         self._normals.clear()
 
     def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
@@ -273,7 +294,7 @@ class Physics:
         }
 
     def set_state(self, state: dict[str, float]) -> None:
-        """Rebuild the space with the body in ``state`` (as returned by :meth:`state`).
+        """Refill the space with a robot in ``state`` (as returned by :meth:`state`).
 
         Args:
             state: a dict with keys x, y, angle, vx, vy, w.

@@ -60,7 +60,7 @@ class PymunkWorld:
         )
 
     def reset(self, pose: Pose) -> None:
-        """Rebuild the space with the robot at rest at ``pose``."""
+        """Refill the space with a new robot at rest at ``pose`` (Physics.reset)."""
         self.physics.reset(*pose)
 
     def drive(
@@ -99,7 +99,7 @@ class PymunkWorld:
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Rebuild the space with the body in ``state`` and its remembered wall normals."""
+        """Refill the space with the body in ``state`` and its remembered wall normals."""
         self.physics.set_state(state["body"])
         self.physics.contact_normals = [(n[0], n[1]) for n in state["normals"]]
 
