@@ -56,7 +56,9 @@ GB = 1 << 30
 #: The process of a CPU-engine run ("bf16", "fp32-fast", the default "auto") before its run's own
 #: arrays: measured 510-538 MB peak RSS for a run of 64 transitions (Intel Xeon, fp32-fast,
 #: torch 2.13), rounded up; a process that runs the kernels' self-checks, as the first on a
-#: machine does (later ones reuse their outcomes, engine/check_cache.py, and peak lower).
+#: machine does (later ones reuse their outcomes, engine/check_cache.py, and peak lower). The
+#: largest measured, so that no CPU's run is under-counted: the AMD EPYC Zen 3's process is
+#: ~120 MB smaller (docs/reliability.md).
 PROCESS_BYTES = 550 * MB
 #: The same for the plain PyTorch engine (``precision = "fp32"``): measured 481 MB.
 PLAIN_PROCESS_BYTES = 500 * MB
