@@ -133,13 +133,13 @@ class Physics:
         self._slip_substeps = math.ceil(self.spec.action_duration / SLIP_PERIOD - 1e-9)
         self._touching = False
         self._normals: list[tuple[float, float]] = []
-        self.space = self._walled_space()
+        self.space, self._wall_shapes = self._walled_space()
         self.body: pymunk.Body
         self._disc: pymunk.Circle
         self._add_robot(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
-    def _walled_space(self) -> pymunk.Space:
-        """The space, and the course's wall shapes, made once (a reset refills the space)."""
+    def _walled_space(self) -> tuple[pymunk.Space, list[pymunk.Segment]]:
+        """The space and the course's wall shapes, made once (a reset refills the space)."""
         space = pymunk.Space()
         # pymunk's defaults are in pixels: 0.1 would allow 10 cm of overlap in our metres.
         space.collision_slop = 1e-4
@@ -147,12 +147,10 @@ class Physics:
         # Walls keep pymunk's default shape settings (friction 0, every filter category, no
         # collision type): making the ~150 shapes was half of a reset's cost, so they are kept.
         Segment = pymunk.Segment
-        self._wall_shapes = [
-            Segment(static, (x1, y1), (x2, y2), 0.0) for x1, y1, x2, y2 in self._wall_list
-        ]
+        walls = [Segment(static, (x1, y1), (x2, y2), 0.0) for x1, y1, x2, y2 in self._wall_list]
         # the robot's only possible partner is a wall, so a wildcard handler sees every contact
         space.on_collision(ROBOT_TYPE, None, pre_solve=self._on_contact)
-        return space
+        return space, walls
 
     def reset(
         self, x: float, y: float, heading: float, vx: float = 0.0, vy: float = 0.0, w: float = 0.0
