@@ -34,6 +34,7 @@ from dqnrobot.analysis import claims, stats
 from dqnrobot.analysis.results import load_evals, require_runs
 from dqnrobot.cli import app
 from dqnrobot.config import load_config
+from dqnrobot.experiment.study import Study, load_study
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -776,16 +777,17 @@ def test_readme_quotes_the_worlds_likeness_as_measured() -> None:
     assert f"distance sensors within {1000 * sensors:.2f} mm" in text
 
 
+def _world_study_runs(study: Study) -> tuple[int, int]:
+    """(finished, planned) runs of the world study: the seed folders with DONE under
+    results/studies/world, and the grid its study file plans."""
+    done = len(list((STUDIES / "world").glob("*/*/seed-*/DONE")))
+    return done, sum(len(c.methods) for c in study.cells) * len(study.seeds)
+
+
 def test_readme_counts_the_world_studys_finished_runs_as_committed() -> None:
     """The README's count of the world study's finished runs: the published seed folders with
     DONE under results/studies/world, of the grid its study file plans."""
-    import re
-
-    from dqnrobot.experiment.study import load_study
-
-    study = load_study("world")
-    planned = sum(len(c.methods) for c in study.cells) * len(study.seeds)
-    done = len(list((REPO / "results" / "studies" / "world").glob("*/*/seed-*/DONE")))
+    done, planned = _world_study_runs(load_study("world"))
     text = " ".join(README.read_text().split())
     match = re.search(r"(\d+) of its (\d+) runs are finished and published", text)
     assert match, "the README says how many of the world study's runs are finished"
@@ -816,12 +818,10 @@ def test_readme_answers_is_it_our_world_per_claim_only_once_the_study_is_finishe
     them from the published files; before that it says the question is not answered yet and
     gives no verdict per world."""
     from dqnrobot.analysis.study_report import study_verdicts
-    from dqnrobot.experiment.study import load_study
 
     study = load_study("world")
     assert {c.name for c in study.cells} == set(WORLD_PHRASES)
-    planned = sum(len(c.methods) for c in study.cells) * len(study.seeds)
-    done = len(list((STUDIES / "world").glob("*/*/seed-*/DONE")))
+    done, planned = _world_study_runs(study)
     text = README.read_text()
     section = text.split("**Is it our world?", 1)[1].split("\n## ", 1)[0]
     if done < planned:

@@ -86,6 +86,11 @@ def _cell_claims(study_out: Path, cell: Cell) -> dict[str, Claim | None]:
     }
 
 
+def _all_claims(study: Study, study_out: Path) -> dict[str, dict[str, Claim | None]]:
+    """Each cell's claims (:func:`_cell_claims`), by cell name."""
+    return {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
+
+
 def _score_tables(study_out: Path, cell: Cell) -> dict[str, tuple[np.ndarray, str]]:
     """{method: (seeds x tests score matrix, measure)} of one cell."""
     cell_dir = study_out / cell.name
@@ -234,7 +239,7 @@ def _repeat_section(
 
 def render_study(study: Study, study_out: Path) -> str:
     """The markdown of STUDY.md (see :func:`write_study_report`): its sections in order."""
-    all_claims = {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
+    all_claims = _all_claims(study, study_out)
     lines = [
         *_header_section(study, study_out),
         *_cells_section(study, study_out),
@@ -362,7 +367,7 @@ def verdicts_across_cells(
 def study_verdicts(study: Study, study_out: Path) -> dict[str, dict[str, str]]:
     """Per claim, the verdict in each cell that tested it, from the cells' finished runs: what
     STUDY.md's "One verdict in every cell?" counts (the README's per-world answer quotes it)."""
-    return verdicts_across_cells(study, {c.name: _cell_claims(study_out, c) for c in study.cells})
+    return verdicts_across_cells(study, _all_claims(study, study_out))
 
 
 def _agreement_section(study: Study, all_claims: dict[str, dict[str, Claim | None]]) -> list[str]:
@@ -472,7 +477,7 @@ def plot_study(study: Study, study_out: Path) -> list[Path]:
     """Draw ``study_claims`` and ``study_rewards`` (PNG) into ``<study_out>/figures/``."""
     out_dir = study_out / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
-    all_claims = {cell.name: _cell_claims(study_out, cell) for cell in study.cells}
+    all_claims = _all_claims(study, study_out)
     cells = study.cells
     fig = Figure(figsize=(1.6 + 1.5 * len(cells), 0.6 + 0.45 * len(CLAIM_KEYS)), layout="tight")
     ax = fig.add_subplot()
